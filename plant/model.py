@@ -1,0 +1,186 @@
+"""What every arm model offers: the base of the pneumatic and impedance arms.
+
+An :class:`ArmModel` is the nonlinear continuous-time model ``xdot(x, u)`` of
+one plant, built on a :class:`~plant.rigid_body.RigidBody`. The same class
+serves as the ground truth inside the simulator and as the nominal model a
+controller linearizes; the two are always separate instances (see
+:meth:`ArmModel.copy`, :meth:`with_payload`, :meth:`perturbed`).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from plant.interface import InputKind
+from plant.rigid_body import PayloadMount, RigidBody
+
+__all__ = ["ArmModel", "validate_payload"]
+
+
+def validate_payload(payload_kg: Any, max_payload_kg: float, plant: str) -> float:
+    """``payload_kg`` as a float, or a ValueError saying what is wrong with it."""
+    try:
+        kg = float(payload_kg)
+    except (TypeError, ValueError):
+        raise ValueError(f"payload_kg must be a number, got {payload_kg!r}") from None
+    if not math.isfinite(kg):
+        raise ValueError(f"payload_kg must be finite, got {kg}")
+    if kg < 0.0:
+        raise ValueError(f"payload_kg must be >= 0, got {kg}")
+    if kg > max_payload_kg + 1e-9:
+        raise ValueError(f"payload_kg {kg} exceeds {plant}'s limit of {max_payload_kg:.3f} kg")
+    return kg
+
+
+class ArmModel(ABC):
+    """Nonlinear model of one arm.
+
+    Attributes:
+        name: plant name.
+        body: the rigid-body model (Pinocchio) of the controlled joints.
+        params: the actuation parameters (a frozen dataclass).
+        urdf_path: URDF used for the dynamics and the viewer.
+        viewer_urdf_path: URDF for the 3D view (may contain more joints).
+        payload_mount: where a payload attaches.
+        max_payload_kg: the largest payload accepted.
+    """
+
+    input_kind: ClassVar[InputKind]
+
+    def __init__(
+        self,
+        name: str,
+        body: RigidBody,
+        params: Any,
+        urdf_path: Path,
+        payload_mount: PayloadMount,
+        max_payload_kg: float,
+        viewer_urdf_path: Path | None = None,
+    ) -> None:
+        self.name = name
+        self.body = body
+        self.params = params
+        self.urdf_path = urdf_path
+        self.viewer_urdf_path = viewer_urdf_path or urdf_path
+        self.payload_mount = payload_mount
+        self.max_payload_kg = max_payload_kg
+
+    # -- sizes and names ----------------------------------------------------
+    @property
+    def n_joints(self) -> int:
+        return self.body.n_joints
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.body.joint_names
+
+    @property
+    @abstractmethod
+    def n_states(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def n_inputs(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def input_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def q_min_rad(self) -> np.ndarray:
+        return self.body.q_min_rad
+
+    @property
+    def q_max_rad(self) -> np.ndarray:
+        return self.body.q_max_rad
+
+    @property
+    @abstractmethod
+    def u_min(self) -> np.ndarray: ...
+
+    @property
+    @abstractmethod
+    def u_max(self) -> np.ndarray: ...
+
+    @property
+    def payload_kg(self) -> float:
+        return self.body.payload_kg
+
+    # -- rigid-body terms (Eq 3.1) ------------------------------------------
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M(q), shape (n, n), kg m^2."""
+        return self.body.mass_matrix(q)
+
+    def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """C(q, qd), shape (n, n), kg m^2 / s."""
+        return self.body.coriolis_matrix(q, qd)
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """G(q), shape (n,), N m: joint torques that hold the links against gravity."""
+        return self.body.gravity(q)
+
+    # -- dynamics -----------------------------------------------------------
+    @abstractmethod
+    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Continuous nonlinear dynamics, ``xdot = f(x, u)``."""
+
+    @abstractmethod
+    def rest_input(self) -> np.ndarray:
+        """The input that holds the arm still at q = 0."""
+
+    @abstractmethod
+    def rest_state(self) -> np.ndarray:
+        """The equilibrium state at q = 0 under :meth:`rest_input`."""
+
+    @abstractmethod
+    def mechanical_energy(self, x: np.ndarray, u: np.ndarray) -> float:
+        """Stored mechanical energy, J, conserved by ``xdot`` without damping
+        and with a constant input (kinetic + gravity + spring potential)."""
+
+    def split_state(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(qd, q) views of a state vector ordered as in Eq 3.6 / 3.14."""
+        n = self.n_joints
+        return x[:n], x[n : 2 * n]
+
+    # -- variants -----------------------------------------------------------
+    def copy(self) -> "ArmModel":
+        """An independent copy (own Pinocchio data; safe for another thread)."""
+        new = copy.copy(self)
+        new.body = self.body.copy()
+        return new
+
+    def with_payload(self, payload_kg: float) -> "ArmModel":
+        """A copy carrying ``payload_kg`` at :attr:`payload_mount`."""
+        kg = validate_payload(payload_kg, self.max_payload_kg, self.name)
+        new = self.copy()
+        new.body.set_payload(kg, self.payload_mount)
+        return new
+
+    def with_params(self, **changes: Any) -> "ArmModel":
+        """A copy with some actuation parameters replaced (arrays broadcast to
+        one value per joint), e.g. ``with_params(damping_nms_rad=0.0)``."""
+        fields = {f.name for f in dataclasses.fields(self.params)}
+        unknown = set(changes) - fields
+        if unknown:
+            raise ValueError(f"unknown {self.name} parameters {sorted(unknown)}; known: {sorted(fields)}")
+        new = self.copy()
+        new.params = self.params.replace(**changes)
+        return new
+
+    def perturbed(
+        self, mass_scale: np.ndarray | float = 1.0, inertia_scale: np.ndarray | float = 1.0
+    ) -> "ArmModel":
+        """A copy whose link masses and inertias are scaled per link (Fig 3.4)."""
+        new = self.copy()
+        new.body.scale_links(np.asarray(mass_scale, float), np.asarray(inertia_scale, float))
+        return new
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, n_joints={self.n_joints}, payload_kg={self.payload_kg:g})"
