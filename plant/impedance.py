@@ -127,6 +127,39 @@ class ImpedanceArm(ArmModel):
         qdd = self.body.forward_dynamics(q, qd, tau)
         return np.concatenate([qdd, qd])
 
+    def state_matrices(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A(x) of Eq 3.8 and B(x) of Eq 3.9; the affine term is the residual
+        gravity acceleration -M^-1 (G_true - G_compensated), zero without payload."""
+        n = self.n_joints
+        qd, q = x[:n], x[n:]
+        p = self.params
+        minv = self.body.mass_matrix_inverse(q)
+        a = np.zeros((2 * n, 2 * n))
+        a[:n, :n] = -minv @ (self.body.coriolis_matrix(q, qd) + np.diag(p.kd_nms_rad))
+        a[:n, n:] = -minv * p.kp_nm_rad
+        a[n:, :n] = np.eye(n)
+        b = np.zeros((2 * n, n))
+        b[:n, :] = minv * p.kp_nm_rad
+        affine = np.zeros(2 * n)
+        affine[:n] = -minv @ self.residual_gravity(q)
+        return a, b, affine
+
+    def xdot_jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """df/dx and df/du of Eq 3.4 with the low level's gravity compensation."""
+        n = self.n_joints
+        qd, q = x[:n], x[n:]
+        p = self.params
+        tau = p.kp_nm_rad * (u - q) - p.kd_nms_rad * qd + self.compensation_body.gravity(q)
+        ddq_dq, ddq_dqd, minv = self.body.forward_dynamics_derivatives(q, qd, tau)
+        dtau_dq = self.compensation_body.gravity_derivative(q) - np.diag(p.kp_nm_rad)
+        a = np.zeros((2 * n, 2 * n))
+        a[:n, :n] = ddq_dqd - minv * p.kd_nms_rad
+        a[:n, n:] = ddq_dq + minv @ dtau_dq
+        a[n:, :n] = np.eye(n)
+        b = np.zeros((2 * n, n))
+        b[:n, :] = minv * p.kp_nm_rad
+        return a, b
+
     def rest_input(self) -> np.ndarray:
         return np.zeros(self.n_inputs)
 

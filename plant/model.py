@@ -132,6 +132,18 @@ class ArmModel(ABC):
         """Continuous nonlinear dynamics, ``xdot = f(x, u)``."""
 
     @abstractmethod
+    def state_matrices(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The state-dependent coefficient form ``xdot = A(x) x + B(x) u + c(x)``
+        (Eq 3.5 / 3.13): A (nx, nx), B (nx, nu), c (nx,). Evaluated at x and
+        held, it is the Fixed-State model; ``A(x) x + B(x) u + c(x)`` equals
+        :meth:`xdot` at that x exactly."""
+
+    @abstractmethod
+    def xdot_jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Analytic ``df/dx`` (nx, nx) and ``df/du`` (nx, nu) of :meth:`xdot`
+        (Pinocchio's ABA derivatives), for the Taylor-Series linearization (Eq 3.19)."""
+
+    @abstractmethod
     def rest_input(self) -> np.ndarray:
         """The input that holds the arm still at q = 0."""
 

@@ -171,6 +171,44 @@ class PneumaticArm(ArmModel):
         out[2 * n :] = c.alpha * p + c.beta * u
         return out
 
+    def state_matrices(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A(x) of Eq 3.16, B of Eq 3.17 and the gravity term -M^-1 G of Eq 3.13."""
+        c = self._c
+        n = c.n
+        qd, q = x[:n], x[n : 2 * n]
+        minv = self.body.mass_matrix_inverse(q)
+        coriolis = self.body.coriolis_matrix(q, qd)
+        a = np.zeros((4 * n, 4 * n))
+        a[:n, :n] = -minv @ (coriolis + np.diag(c.damping))
+        a[:n, n : 2 * n] = -minv * c.stiffness
+        a[:n, 2 * n : 3 * n] = minv * c.gamma_plus
+        a[:n, 3 * n :] = -minv * c.gamma_minus
+        a[n : 2 * n, :n] = np.eye(n)
+        a[2 * n :, 2 * n :] = np.diag(c.alpha)
+        b = np.zeros((4 * n, 2 * n))
+        b[2 * n :, :] = np.diag(c.beta)
+        affine = np.zeros(4 * n)
+        affine[:n] = -minv @ self.body.gravity(q)
+        return a, b, affine
+
+    def xdot_jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """df/dx and df/du of Eq 3.10-3.13 (tau depends on q, qd and p linearly)."""
+        c = self._c
+        n = c.n
+        qd, q, p = x[:n], x[n : 2 * n], x[2 * n :]
+        tau = c.gamma_plus * p[:n] - c.gamma_minus * p[n:] - c.stiffness * q - c.damping * qd
+        ddq_dq, ddq_dqd, minv = self.body.forward_dynamics_derivatives(q, qd, tau)
+        a = np.zeros((4 * n, 4 * n))
+        a[:n, :n] = ddq_dqd - minv * c.damping
+        a[:n, n : 2 * n] = ddq_dq - minv * c.stiffness
+        a[:n, 2 * n : 3 * n] = minv * c.gamma_plus
+        a[:n, 3 * n :] = -minv * c.gamma_minus
+        a[n : 2 * n, :n] = np.eye(n)
+        a[2 * n :, 2 * n :] = np.diag(c.alpha)
+        b = np.zeros((4 * n, 2 * n))
+        b[2 * n :, :] = np.diag(c.beta)
+        return a, b
+
     def steady_state_pressure(self, p_des_kpa: np.ndarray) -> np.ndarray:
         """The pressure a chamber settles at under a constant p_des: -beta/alpha p_des."""
         return -self._c.beta / self._c.alpha * p_des_kpa

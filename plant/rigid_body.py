@@ -134,8 +134,8 @@ class RigidBody:
     # -- dynamics (Eq 3.1) --------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q), shape (n, n), symmetric positive definite, kg m^2."""
-        m = pin.crba(self.model, self.data, q)
-        return np.triu(m) + np.triu(m, 1).T
+        # Pinocchio 4's Python binding returns the full symmetric matrix (tested).
+        return pin.crba(self.model, self.data, q).copy()
 
     def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """C(q, qd), shape (n, n), with Mdot - 2C skew-symmetric (Christoffel form)."""
@@ -156,6 +156,22 @@ class RigidBody:
     def forward_dynamics(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """qdd = M(q)^-1 (tau - C(q, qd) qd - G(q)) by the articulated-body algorithm."""
         return pin.aba(self.model, self.data, q, qd, tau)
+
+    def forward_dynamics_derivatives(
+        self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Analytic d qdd/dq, d qdd/dqd and M(q)^-1 of :meth:`forward_dynamics`
+        (Pinocchio's ABA derivatives), each (n, n), for a fixed ``tau``."""
+        ddq_dq, ddq_dv, minv = pin.computeABADerivatives(self.model, self.data, q, qd, tau)
+        return ddq_dq.copy(), ddq_dv.copy(), minv.copy()
+
+    def gravity_derivative(self, q: np.ndarray) -> np.ndarray:
+        """dG/dq, (n, n), N m / rad."""
+        return pin.computeGeneralizedGravityDerivatives(self.model, self.data, q).copy()
+
+    def mass_matrix_inverse(self, q: np.ndarray) -> np.ndarray:
+        """M(q)^-1, (n, n), symmetric (Pinocchio's O(n^2) algorithm)."""
+        return pin.computeMinverse(self.model, self.data, q).copy()
 
     def frame_position(self, q: np.ndarray, frame: str) -> np.ndarray:
         """World position of a URDF frame (or joint), m."""

@@ -288,3 +288,49 @@ def test_payload_location_is_for_the_grub_only() -> None:
         load_model("baxter", 1.0, payload_location="end")
     with pytest.raises(ValueError, match="payload_location"):
         load_model("grub", 1.0, payload_location="tip")
+
+
+# -- the linear forms the controllers use ---------------------------------------------
+
+
+def random_state_input(model: plant.ArmModel, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(0.7 * model.q_min_rad, 0.7 * model.q_max_rad)
+    qd = rng.normal(0.0, 1.0, model.n_joints)
+    if isinstance(model, PneumaticArm):
+        x = np.concatenate([qd, q, rng.uniform(0, 138, 2 * model.n_joints)])
+        u = rng.uniform(0, 138, 2 * model.n_joints)
+    else:
+        x, u = np.concatenate([qd, q]), q + rng.normal(0, 0.2, model.n_joints)
+    return x, u
+
+
+def test_state_matrices_reproduce_xdot(loaded_model: plant.ArmModel) -> None:
+    """A(x) x + B(x) u + c(x) = f(x, u) (Eq 3.5, 3.13), so FS is exact at its own state."""
+    for seed in range(5):
+        x, u = random_state_input(loaded_model, seed)
+        a, b, c = loaded_model.state_matrices(x)
+        assert np.allclose(a @ x + b @ u + c, loaded_model.xdot(x, u), atol=1e-9)
+
+
+def test_analytic_jacobians_match_finite_differences(loaded_model: plant.ArmModel) -> None:
+    h = 1e-6
+    for seed in range(3):
+        x, u = random_state_input(loaded_model, seed)
+        a, b = loaded_model.xdot_jacobians(x, u)
+        a_fd = np.column_stack(
+            [(loaded_model.xdot(x + h * e, u) - loaded_model.xdot(x - h * e, u)) / (2 * h) for e in np.eye(x.size)]
+        )
+        b_fd = np.column_stack(
+            [(loaded_model.xdot(x, u + h * e) - loaded_model.xdot(x, u - h * e)) / (2 * h) for e in np.eye(u.size)]
+        )
+        scale = max(1.0, np.abs(a_fd).max())
+        assert np.abs(a - a_fd).max() < 1e-5 * scale
+        assert np.allclose(b, b_fd, atol=1e-6)
+
+
+def test_mass_matrix_inverse_is_the_inverse(model: plant.ArmModel) -> None:
+    for q, _ in random_configs(model, 5, seed=10):
+        minv = model.body.mass_matrix_inverse(q)
+        assert np.allclose(minv @ model.mass_matrix(q), np.eye(model.n_joints), atol=1e-10)
+        assert np.array_equal(minv, minv.T)

@@ -1,0 +1,96 @@
+"""Gains of the MPC controllers: one schema for validation, docs and sliders.
+
+Each gain is a per-joint tuple of finite, non-negative floats with a slider
+range in its JSON schema (``json_schema_extra``: ``slider_min``,
+``slider_max``, ``slider_step``); pydantic validates every element, so a NaN,
+infinite or negative weight is refused with a message that names the field
+and the joint. The console's REST API, its OpenAPI document and the viser
+sliders all read these classes.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from plant.impedance import ImpedanceArm
+from plant.model import ArmModel
+
+__all__ = ["ImpedanceMPCWeights", "PressureMPCWeights", "MPCWeights", "default_weights", "BAXTER_TABLE_3_1"]
+
+Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+
+
+def _slider(lo: float, hi: float, step: float) -> dict:
+    return {"slider_min": lo, "slider_max": hi, "slider_step": step}
+
+
+class _PerJoint(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    @model_validator(mode="after")
+    def _same_length(self) -> "_PerJoint":
+        lengths = {name: len(v) for name, v in self if isinstance(v, tuple)}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"every gain needs one value per joint; got lengths {lengths}")
+        return self
+
+    @property
+    def n_joints(self) -> int:
+        return len(next(v for _, v in self if isinstance(v, tuple)))
+
+    def array(self, name: str) -> np.ndarray:
+        return np.asarray(getattr(self, name), dtype=float)
+
+
+class ImpedanceMPCWeights(_PerJoint):
+    """Weights of the Baxter MPC cost, Eq 3.39, per joint (q in rad, q_des in rad)."""
+
+    alpha: tuple[Weight, ...] = Field(description="tracking weight on (q_goal - q)^2", json_schema_extra=_slider(0, 50, 0.1))
+    beta: tuple[Weight, ...] = Field(description="velocity weight on qd^2", json_schema_extra=_slider(0, 1, 0.005))
+    gamma: tuple[Weight, ...] = Field(
+        description="input-rate weight on (q_des,k+1 - q_des,k)^2", json_schema_extra=_slider(0, 2000, 5)
+    )
+
+
+class PressureMPCWeights(_PerJoint):
+    """Weights of the pneumatic MPC cost, Eq 3.40, per joint (q in rad, pressures in kPa)."""
+
+    alpha: tuple[Weight, ...] = Field(description="tracking weight on (q_goal - q)^2", json_schema_extra=_slider(0, 100, 0.5))
+    beta: tuple[Weight, ...] = Field(
+        description="input-rate weight on (p_des,k+1 - p_des,k)^2, both chambers", json_schema_extra=_slider(0, 10, 0.05)
+    )
+    gamma: tuple[Weight, ...] = Field(
+        description="stiffness weight on (p_des,k - p_target)^2, both chambers", json_schema_extra=_slider(0, 0.01, 1e-5)
+    )
+    p_target_kpa: tuple[Weight, ...] = Field(
+        description="pressure the stiffness term pulls both chambers towards", json_schema_extra=_slider(0, 137.9, 0.5)
+    )
+
+
+MPCWeights = ImpedanceMPCWeights | PressureMPCWeights
+
+# Thesis Table 3.1: CT-MPC weights for the physical Baxter, joints 1-7.
+BAXTER_TABLE_3_1 = {
+    "alpha": (3.0, 10.0, 10.0, 5.0, 10.0, 5.0, 5.0),
+    "beta": (0.02, 0.1, 0.08, 0.05, 0.08, 0.05, 0.01),
+    "gamma": (150.0, 700.0, 100.0, 400.0, 100.0, 100.0, 300.0),
+}
+
+
+def default_weights(model: ArmModel, joints: tuple[int, ...] | None = None) -> MPCWeights:
+    """The thesis's weights for ``model``'s joints (0-based indices, default all).
+
+    Baxter: Table 3.1. Pneumatic arms: alpha = 10, beta = 0.7, gamma = 5e-5
+    for every link (Sec 3.4.2); p_target is the plant's rest pressure
+    (assumed: the thesis gives no value).
+    """
+    joints = tuple(range(model.n_joints)) if joints is None else tuple(joints)
+    if isinstance(model, ImpedanceArm):
+        return ImpedanceMPCWeights(**{k: tuple(v[j] for j in joints) for k, v in BAXTER_TABLE_3_1.items()})
+    n = len(joints)
+    return PressureMPCWeights(
+        alpha=(10.0,) * n, beta=(0.7,) * n, gamma=(5e-5,) * n, p_target_kpa=(model.params.rest_pressure_kpa,) * n
+    )
