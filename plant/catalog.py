@@ -92,8 +92,8 @@ def _grub() -> PneumaticArm:
 
 
 GRUB_PAYLOAD_MOUNTS = {
-    "com": PayloadMount("grub_joint", (0.0, 0.0, 0.17568357)),  # URDF (link CoM)
-    "end": PayloadMount("grub_joint", (0.0, 0.0, 0.271)),  # URDF (grub_tip)
+    "com": PayloadMount("grub_link", (0.0, 0.0, 0.17568357)),  # URDF (link CoM)
+    "end": PayloadMount("grub_tip"),  # URDF (0.271 m from the joint)
 }
 
 
@@ -123,7 +123,7 @@ def _king_louie() -> PneumaticArm:
         body=RigidBody(urdf, joints),
         params=params,
         urdf_path=urdf,
-        payload_mount=PayloadMount("kl_wrist", (0.0, 0.0, -0.16)),  # URDF (kl_hand_tip)
+        payload_mount=PayloadMount("kl_hand_tip"),  # URDF (0.16 m past the wrist)
         max_payload_kg=3 * LB_KG,  # thesis ("three pounds is approximately the max payload")
     )
 
@@ -137,15 +137,12 @@ def _baxter() -> ImpedanceArm:
         # assumed (damping ratios 0.05-0.15 at q = 0: intentionally underdamped)
         kd_nms_rad=np.array([2.0, 2.0, 0.3, 0.3, 0.05, 0.05, 0.03]),
     )
-    body = RigidBody(urdf, BAXTER_RIGHT_ARM)
-    # URDF: the payload sits at right_endpoint, which Pinocchio merged into right_w2's body.
-    endpoint = body.model.frames[body.model.getFrameId("right_endpoint")].placement.translation
     return ImpedanceArm(
         name="baxter",
-        body=body,
+        body=RigidBody(urdf, BAXTER_RIGHT_ARM),
         params=params,
         urdf_path=urdf,
-        payload_mount=PayloadMount("right_w2", tuple(float(v) for v in endpoint)),
+        payload_mount=PayloadMount("right_endpoint"),  # URDF (the gripper's end point)
         max_payload_kg=2.2,  # assumed (Rethink Robotics' published payload for Baxter)
     )
 
@@ -154,7 +151,12 @@ _BUILDERS = {"grub": _grub, "king-louie": _king_louie, "baxter": _baxter}
 _CACHE: dict[str, ArmModel] = {}
 
 
-def load_model(name: str, payload_kg: float = 0.0, payload_location: str | None = None) -> ArmModel:
+def load_model(
+    name: str,
+    payload_kg: float = 0.0,
+    payload_location: str | None = None,
+    joints: tuple[str, ...] | None = None,
+) -> ArmModel:
     """The nominal model of plant ``name`` with a payload of ``payload_kg``.
 
     Args:
@@ -162,6 +164,8 @@ def load_model(name: str, payload_kg: float = 0.0, payload_location: str | None 
         payload_kg: a point-mass payload at the end effector (for the Grub, at
             the link's CoM by default, as in the thesis's simulation).
         payload_location: the Grub only: "com" (default) or "end" of the link.
+        joints: keep only these joints (URDF names, e.g. Baxter's first three
+            for the thesis's 3-link simulations); the others are locked at 0.
 
     Returns a fresh, independent model each call (own Pinocchio data).
 
@@ -174,7 +178,7 @@ def load_model(name: str, payload_kg: float = 0.0, payload_location: str | None 
         raise UnknownPlantError(name)
     if name not in _CACHE:  # parse each URDF once; hand out copies
         _CACHE[name] = _BUILDERS[name]()
-    model = _CACHE[name].copy()
+    model = _CACHE[name].copy() if joints is None else _CACHE[name].with_joints(tuple(joints))
     if payload_location is not None:
         if name != "grub":
             raise ValueError(f"payload_location applies to the grub only, not {name}")

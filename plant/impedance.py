@@ -52,6 +52,14 @@ class ImpedanceParams:
     def replace(self, **changes: Any) -> "ImpedanceParams":
         return dataclasses.replace(self, **changes)
 
+    def subset(self, joints: list[int]) -> "ImpedanceParams":
+        """The parameters of some joints only (0-based indices)."""
+        return self.replace(**{
+            f.name: getattr(self, f.name)[joints]
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), np.ndarray)
+        })
+
     def scaled(self, **factors: float) -> "ImpedanceParams":
         """Gains multiplied by factors, e.g. ``scaled(kd_nms_rad=3.0)`` (Fig 3.5)."""
         return self.replace(**{k: getattr(self, k) * v for k, v in factors.items()})
@@ -71,6 +79,11 @@ class ImpedanceArm(ArmModel):
     def copy(self) -> "ImpedanceArm":
         new = super().copy()
         new.compensation_body = self.compensation_body.copy()
+        return new
+
+    def with_joints(self, joints: tuple[str, ...]) -> "ImpedanceArm":
+        new = super().with_joints(joints)
+        new.compensation_body = RigidBody(self.urdf_path, tuple(joints))
         return new
 
     def perturbed(

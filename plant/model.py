@@ -186,6 +186,22 @@ class ArmModel(ABC):
         new.params = self.params.replace(**changes)
         return new
 
+    def with_joints(self, joints: tuple[str, ...]) -> "ArmModel":
+        """A copy that keeps only ``joints`` (in the original order); every
+        other joint is locked at 0 and its bodies merge into their parents.
+        Built afresh from the URDF (apply :meth:`perturbed` afterwards)."""
+        unknown = [j for j in joints if j not in self.joint_names]
+        if unknown or not joints:
+            raise ValueError(f"{self.name} has no joints {unknown}; its joints: {', '.join(self.joint_names)}")
+        keep = [self.joint_names.index(j) for j in joints]
+        if keep != sorted(keep):
+            raise ValueError(f"list joints in kinematic order: {', '.join(self.joint_names)}")
+        new = copy.copy(self)
+        new.body = RigidBody(self.urdf_path, tuple(joints))
+        new.params = self.params.subset(keep)
+        new.body.set_payload(self.payload_kg, self.payload_mount)
+        return new
+
     def perturbed(
         self, mass_scale: np.ndarray | float = 1.0, inertia_scale: np.ndarray | float = 1.0
     ) -> "ArmModel":

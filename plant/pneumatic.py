@@ -78,6 +78,14 @@ class PneumaticParams:
     def replace(self, **changes: Any) -> "PneumaticParams":
         return dataclasses.replace(self, **changes)
 
+    def subset(self, joints: list[int]) -> "PneumaticParams":
+        """The parameters of some joints only (0-based indices)."""
+        return self.replace(**{
+            f.name: getattr(self, f.name)[joints]
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), np.ndarray)
+        })
+
     def scaled(self, **factors: float) -> "PneumaticParams":
         """Parameters with fields multiplied by factors, e.g. ``scaled(stiffness_nm_rad=1.2)``."""
         return self.replace(**{k: getattr(self, k) * v for k, v in factors.items()})

@@ -23,10 +23,11 @@ __all__ = ["PayloadMount", "RigidBody"]
 
 @dataclass(frozen=True)
 class PayloadMount:
-    """Where a payload sits: a point at ``offset_m`` in the frame of ``joint``."""
+    """Where a payload sits: a point at ``offset_m`` in the URDF frame ``frame``
+    (a link or joint name; it stays valid when joints are locked and bodies merge)."""
 
-    joint: str
-    offset_m: tuple[float, float, float]
+    frame: str
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class RigidBody:
@@ -103,9 +104,12 @@ class RigidBody:
         if payload_kg > 0.0:
             if mount is None:
                 raise ValueError("a payload needs a mount")
-            jid = self.model.getJointId(mount.joint)
-            point = pin.Inertia(payload_kg, np.array(mount.offset_m, dtype=float), np.zeros((3, 3)))
-            self.model.inertias[jid] = self.model.inertias[jid] + point
+            if not self.model.existFrame(mount.frame):
+                raise ValueError(f"no frame {mount.frame!r} to mount a payload on")
+            frame = self.model.frames[self.model.getFrameId(mount.frame)]
+            lever = frame.placement.act(np.array(mount.offset_m, dtype=float))  # in the parent joint's frame
+            point = pin.Inertia(payload_kg, lever, np.zeros((3, 3)))
+            self.model.inertias[frame.parentJoint] = self.model.inertias[frame.parentJoint] + point
 
     def scale_links(self, mass_scale: np.ndarray, inertia_scale: np.ndarray) -> None:
         """Scale each moving link's mass and rotational inertia (about its CoM).

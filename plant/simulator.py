@@ -136,11 +136,17 @@ class SimulatedPlant:
 
     @classmethod
     def create(
-        cls, name: str, payload_kg: float = 0.0, config: SimConfig | None = None, seed: int = 0
+        cls,
+        name: str,
+        payload_kg: float = 0.0,
+        config: SimConfig | None = None,
+        seed: int = 0,
+        joints: tuple[str, ...] | None = None,
     ) -> "SimulatedPlant":
-        """A simulator of plant ``name`` (see :func:`plant.load_model`)."""
+        """A simulator of plant ``name`` (see :func:`plant.load_model`; ``joints``
+        keeps a sub-arm, the other joints locked)."""
         config = config or SimConfig()
-        return cls(load_model(name, payload_kg, config.payload_location), config, seed)
+        return cls(load_model(name, payload_kg, config.payload_location, joints), config, seed)
 
     @staticmethod
     def _apply_deviations(model: ArmModel, config: SimConfig) -> ArmModel:

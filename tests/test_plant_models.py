@@ -334,3 +334,19 @@ def test_mass_matrix_inverse_is_the_inverse(model: plant.ArmModel) -> None:
         minv = model.body.mass_matrix_inverse(q)
         assert np.allclose(minv @ model.mass_matrix(q), np.eye(model.n_joints), atol=1e-10)
         assert np.array_equal(minv, minv.T)
+
+
+def test_a_sub_arm_locks_the_other_joints() -> None:
+    """Baxter's first three joints, as in the thesis's 3-link simulations."""
+    full = load_model("baxter", payload_kg=1.0)
+    sub = load_model("baxter", payload_kg=1.0, joints=("right_s0", "right_s1", "right_e0"))
+    assert sub.n_joints == 3 and sub.n_states == 6
+    assert np.array_equal(sub.params.kp_nm_rad, full.params.kp_nm_rad[:3])
+    q = np.deg2rad([10.0, -20.0, 30.0])
+    q_full = np.concatenate([q, np.zeros(4)])
+    # same links, the distal ones rigid: the leading block of M and gravity agree
+    assert np.allclose(sub.mass_matrix(q), full.mass_matrix(q_full)[:3, :3], atol=1e-12)
+    assert np.allclose(sub.gravity(q), full.gravity(q_full)[:3], atol=1e-12)
+    assert np.allclose(sub.residual_gravity(q), full.residual_gravity(q_full)[:3], atol=1e-12)
+    with pytest.raises(ValueError, match="no joints"):
+        load_model("baxter", joints=("right_s0", "left_s1"))
