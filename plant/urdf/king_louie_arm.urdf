@@ -2,7 +2,8 @@
 <!--
   One 4-DoF inflatable arm of the humanoid King Louie (Pneubotics), written
   for softarm. q = 0 is the arm hanging straight down (-z); gravity along -z.
-  Joint 1 abducts the shoulder (axis x), joints 2-4 flex the shoulder, elbow
+  This is the left arm: the torso lies on its -y side, so positive abduction
+  (joint 1, axis x) lifts the arm away from it. Joints 2-4 flex the shoulder, elbow
   and wrist in one plane (axis y), so link 2 carries the rest of the arm.
   Numbers and where they come from:
   - total mass 2.27 kg: thesis ("the arm itself weighs about five pounds").
@@ -19,7 +20,7 @@
 <robot name="king_louie_arm">
   <link name="kl_torso">
     <visual>
-      <origin xyz="0 0.22 -0.15" rpy="0 0 0"/>
+      <origin xyz="0 -0.22 -0.15" rpy="0 0 0"/>
       <geometry><box size="0.30 0.36 0.45"/></geometry>
       <material name="torso_red"><color rgba="0.70 0.18 0.16 1"/></material>
     </visual>

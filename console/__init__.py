@@ -1,0 +1,16 @@
+"""What runs and shows: the real-time loop, the FastAPI server, the viser view, the CLI.
+
+``console`` is the only package that owns time and threads (see DESIGN.md). Its
+modules, one concept each:
+
+- :mod:`console.runtime`: :class:`~console.runtime.Runtime`, the simulated plant
+  stepped in real time in its own thread.
+- :mod:`console.viewer`: :class:`~console.viewer.Viewer`, the viser 3D view and GUI.
+- :mod:`console.app`: :func:`~console.app.create_app`, the FastAPI REST API and
+  operator page.
+- :mod:`console.serve`: runs the three together until SIGINT/SIGTERM.
+- :mod:`console.cli`: the ``softarm`` command line.
+
+Nothing is imported here, so ``softarm`` can set environment variables (BLAS
+threads) before numpy loads.
+"""

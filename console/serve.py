@@ -1,0 +1,161 @@
+"""``softarm serve``: the runtime, the viser view and the REST API in one process.
+
+:func:`serve` starts the three, reports their URLs, and blocks until SIGINT
+(Ctrl-C) or SIGTERM; then it stops uvicorn, the viewer and the runtime, in that
+order, so both ports are free when it returns. A second signal during that
+stop raises KeyboardInterrupt (the impatient operator's way out). uvicorn runs in a thread of its
+own: its signal handling would re-raise SIGINT at the end, and the main thread
+is the only one that can receive signals.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import FrameType
+
+import uvicorn
+
+from console.app import create_app
+from console.runtime import Runtime
+from console.viewer import Viewer
+
+__all__ = ["PortInUseError", "ServeUrls", "bind_socket", "serve"]
+
+logger = logging.getLogger(__name__)
+
+_WILDCARD_HOSTS = ("", "0.0.0.0", "::")
+
+
+class PortInUseError(OSError):
+    """The port asked for the REST API is taken."""
+
+
+@dataclass(frozen=True)
+class ServeUrls:
+    """Where a running console can be reached."""
+
+    console_url: str
+    viser_url: str
+    docs_url: str
+
+
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port`` for uvicorn (port 0: any free port).
+
+    Raises:
+        PortInUseError: the port is taken, with a message saying what to do.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as err:
+        sock.close()
+        raise PortInUseError(
+            f"cannot serve the console on {host}:{port}: {err.strerror or err}. "
+            "Is another `softarm serve` running? Choose another port with --port."
+        ) from err
+    sock.set_inheritable(True)
+    return sock
+
+
+def _url(host: str, port: int, path: str = "") -> str:
+    shown = "127.0.0.1" if host in _WILDCARD_HOSTS else host
+    if ":" in shown:
+        shown = f"[{shown}]"
+    return f"http://{shown}:{port}{path}"
+
+
+def serve(
+    plant: str = "king-louie",
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    viser_port: int = 8080,
+    on_ready: Callable[[ServeUrls], None] | None = None,
+    stop_event: threading.Event | None = None,
+) -> None:
+    """Run the console until SIGINT/SIGTERM (or ``stop_event``), then stop cleanly.
+
+    Args:
+        plant: the plant to start with.
+        host: interface both servers listen on.
+        port: REST API and operator page port (fails if taken; 0 picks one).
+        viser_port: first port viser tries (it moves up to the next free one).
+        on_ready: called with the URLs once both servers accept connections.
+        stop_event: set it to stop (besides the signals); for embedding.
+
+    Raises:
+        PortInUseError: ``port`` is taken.
+        ValueError: an unknown plant.
+    """
+    stop = stop_event or threading.Event()
+    sock = bind_socket(host, port)
+    runtime: Runtime | None = None
+    viewer: Viewer | None = None
+    server: uvicorn.Server | None = None
+    server_thread: threading.Thread | None = None
+    previous_handlers: dict[int, object] = {}
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        if stop.is_set():  # a second Ctrl-C: give up on the clean stop
+            raise KeyboardInterrupt
+        logger.info("got %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    try:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                previous_handlers[sig] = signal.signal(sig, on_signal)
+        runtime = Runtime(plant)
+        runtime.start()
+        viewer = Viewer(runtime, host=host, port=viser_port)
+        viewer.start()
+        if stop.is_set():  # interrupted while starting
+            return
+        api_port = sock.getsockname()[1]
+        urls = ServeUrls(
+            console_url=_url(host, api_port, "/"),
+            viser_url=_url(host, viewer.port),
+            docs_url=_url(host, api_port, "/docs"),
+        )
+        app = create_app(runtime, urls.viser_url)
+        config = uvicorn.Config(
+            app, log_level="warning", access_log=False, timeout_graceful_shutdown=3, lifespan="off"
+        )
+        server = uvicorn.Server(config)
+        server_thread = threading.Thread(
+            target=server.run, kwargs={"sockets": [sock]}, name="softarm-uvicorn", daemon=True
+        )
+        server_thread.start()
+        while not server.started and server_thread.is_alive() and not stop.is_set():
+            time.sleep(0.02)
+        if not server.started:
+            if not stop.is_set():
+                raise RuntimeError("the REST API server did not start (see the log above)")
+            return
+        if on_ready is not None:
+            on_ready(urls)
+        while not stop.wait(0.25):
+            if not server_thread.is_alive():
+                logger.error("the REST API server stopped unexpectedly")
+                break
+    finally:
+        if server is not None:
+            server.should_exit = True
+        if server_thread is not None and server_thread.is_alive():
+            server_thread.join(timeout=5.0)
+        if viewer is not None:
+            viewer.stop()
+        if runtime is not None:
+            runtime.stop()
+        sock.close()
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)  # type: ignore[arg-type]

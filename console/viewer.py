@@ -1,0 +1,498 @@
+"""The viser 3D view and operator GUI of a :class:`~console.runtime.Runtime`.
+
+:class:`Viewer` shows the running plant's URDF (via ``viser.extras.ViserUrdf``)
+and, in ``add_folder`` blocks, a plant dropdown, one slider per input (chamber
+pressure in kPa for the pneumatic arms, q_des in degrees for Baxter), payload
+buttons, a live plot of the joint angles and a status line.
+
+It never touches physics: it reads :meth:`Runtime.snapshot` and
+:meth:`Runtime.history` from its own thread, moving the 3D model at most at
+``scene_rate_hz`` (``ViserUrdf.update_cfg`` costs several ms, so never at the
+physics rate) and refreshing plot, status and slider positions at
+``gui_rate_hz``. Only that thread builds and updates GUI and scene handles;
+GUI callbacks (run by viser in its thread pool) only call the runtime's
+thread-safe setters. A plant switch, from the dropdown or the REST API, shows
+up as a new ``Snapshot.plant_serial``; the thread then rebuilds the plant's
+part of the GUI and loads its URDF.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import viser
+import viser.uplot
+import yourdfpy
+from viser.extras import ViserUrdf
+
+import plant
+from plant.interface import InputKind, PlantInfo
+
+from console.runtime import Runtime, Snapshot
+
+__all__ = ["Viewer", "load_urdf", "payload_to_attach_kg"]
+
+logger = logging.getLogger(__name__)
+
+_PLOT_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf")
+_PLOT_WINDOW_S = 10.0
+_PACKAGE_PREFIX = "package://"
+# Where the camera looks from, relative to the robot's bounding box (in box
+# diagonals): the side from which each arm's motion plane is best seen.
+_CAMERA_DIRECTIONS = {
+    "grub": (0.35, -1.3, 0.45),  # swings in the x-z plane
+    "king-louie": (-1.0, -1.2, 0.5),  # faces -x; torso on +y
+    "baxter": (1.5, -1.1, 0.7),  # faces +x
+}
+# A slider the operator moved less than this long ago is not pulled back to the
+# runtime's command (the callback may not have reached the runtime yet).
+_USER_GRACE_S = 0.5
+
+
+def load_urdf(urdf_path: Path) -> yourdfpy.URDF:
+    """Load a plant's URDF with its visual meshes for the viewer.
+
+    ``package://<pkg>/...`` URIs (Baxter's meshes from example-robot-data) resolve
+    against :func:`plant.urdf_package_root`; other paths resolve next to the URDF.
+    """
+    urdf_path = Path(urdf_path)
+    package_root: list[Path] = []  # looked up once, only when a package:// URI appears
+
+    def resolve(fname: str) -> str:
+        if fname.startswith(_PACKAGE_PREFIX):
+            if not package_root:
+                package_root.append(plant.urdf_package_root())
+            _package, _, relative = fname[len(_PACKAGE_PREFIX) :].partition("/")
+            return str(package_root[0] / relative)
+        return yourdfpy.filename_handler_magic(fname, dir=urdf_path.parent)
+
+    return yourdfpy.URDF.load(
+        str(urdf_path),
+        build_scene_graph=True,
+        load_meshes=True,
+        build_collision_scene_graph=False,
+        load_collision_meshes=False,
+        filename_handler=resolve,
+    )
+
+
+def payload_to_attach_kg(info: PlantInfo) -> float:
+    """The payload the "Attach payload" button attaches: 3 lb, or the plant's maximum."""
+    return min(3.0 * plant.LB_KG, info.max_payload_kg)
+
+
+def _payload_label(kg: float) -> str:
+    if math.isclose(kg, 3.0 * plant.LB_KG, rel_tol=1e-6):
+        return "Attach payload (3 lb)"
+    return f"Attach payload ({kg:.2f} kg)"
+
+
+def _input_joint(info: PlantInfo, index: int) -> tuple[int, str]:
+    """(joint number from 0, chamber sign "+"/"-"/"") of input ``index``."""
+    name = info.input_names[index]
+    joint, _, what = name.partition("/")
+    if joint in info.joint_names:
+        sign = "+" if what.endswith("plus") else "-" if what.endswith("minus") else ""
+        return info.joint_names.index(joint), sign
+    if info.input_kind == InputKind.PRESSURE and info.n_inputs == 2 * info.n_joints:
+        return index % info.n_joints, "+" if index < info.n_joints else "-"
+    return index, ""
+
+
+def _input_label(info: PlantInfo, index: int) -> str:
+    """Slider label: "J2 p+ (kPa)" for a chamber, "J2 right_s1 q_des (deg)" for Baxter."""
+    joint, sign = _input_joint(info, index)
+    if info.input_kind == InputKind.PRESSURE:
+        return f"J{joint + 1} p{sign} (kPa)"
+    name = info.joint_names[joint] if joint < info.n_joints else info.input_names[index]
+    return f"J{joint + 1} {name} q_des (deg)"
+
+
+def _input_sort_key(info: PlantInfo, index: int) -> tuple[int, int]:
+    joint, sign = _input_joint(info, index)
+    return joint, 1 if sign == "-" else 0
+
+
+@dataclass
+class _PlantView:
+    """Everything the viewer shows for one plant; rebuilt on a plant switch."""
+
+    serial: int
+    info: PlantInfo
+    root: viser.FrameHandle
+    urdf: ViserUrdf
+    cfg_index: np.ndarray  # where info.joint_names[i] sits in the URDF's actuated joints
+    n_cfg: int
+    folder: viser.GuiFolderHandle
+    sliders: list[viser.GuiSliderHandle] = field(default_factory=list)
+    plot: viser.GuiUplotHandle | None = None
+    last_q_rad: np.ndarray | None = None
+
+
+class Viewer:
+    """viser server showing a runtime's plant in 3D, with sliders and a live plot.
+
+    Args:
+        runtime: the runtime to show and command.
+        host: interface viser listens on.
+        port: port viser tries first (it takes the next free one if busy; see
+            :attr:`port`). 0 picks any free port.
+        scene_rate_hz: most 3D updates per second (<= 30).
+        gui_rate_hz: plot, status and slider refreshes per second.
+    """
+
+    def __init__(
+        self,
+        runtime: Runtime,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        scene_rate_hz: float = 30.0,
+        gui_rate_hz: float = 10.0,
+    ) -> None:
+        self._runtime = runtime
+        self._host = host
+        self._requested_port = port
+        self._scene_period_s = 1.0 / min(scene_rate_hz, 30.0)
+        self._gui_period_s = 1.0 / gui_rate_hz
+        self._server: viser.ViserServer | None = None
+        self._view: _PlantView | None = None
+        self._plant_dropdown: viser.GuiDropdownHandle[str] | None = None
+        self._status: viser.GuiMarkdownHandle | None = None
+        self._urdf_cache: dict[Path, yourdfpy.URDF] = {}  # Baxter's meshes take seconds to load
+        self._command_lock = threading.Lock()  # slider callbacks' read-modify-write of u
+        self._stop_event = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Start the viser server, build the GUI and start the update thread."""
+        if self._server is not None:
+            return
+        server = viser.ViserServer(
+            host=self._host, port=self._requested_port, label="softarm", verbose=False
+        )
+        self._server = server
+        server.scene.set_up_direction("+z")
+        self._build_static_gui(server)
+        self._build_plant_view(self._runtime.snapshot())
+        self._stop_event.clear()
+        self._thread = threading.Thread(target=self._run, name="softarm-viewer", daemon=True)
+        self._thread.start()
+        logger.info("viser listening on %s", self.url)
+
+    def stop(self) -> None:
+        """Stop the update thread and the viser server (idempotent)."""
+        self._stop_event.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=5.0)
+        server, self._server = self._server, None
+        if server is not None:
+            server.stop()
+            logger.info("viser stopped")
+
+    @property
+    def port(self) -> int:
+        """The port viser actually listens on."""
+        if self._server is None:
+            raise RuntimeError("the viewer is not started")
+        return self._server.get_port()
+
+    @property
+    def url(self) -> str:
+        """``http://host:port`` of the viser page."""
+        return f"http://{self._host}:{self.port}"
+
+    # ------------------------------------------------------------------ GUI
+
+    def _build_static_gui(self, server: viser.ViserServer) -> None:
+        """The parts of the GUI that survive a plant switch."""
+        with server.gui.add_folder("Plant", order=0):
+            self._plant_dropdown = server.gui.add_dropdown(
+                "Plant", self._runtime.plant_names, initial_value=self._runtime.plant
+            )
+            self._status = server.gui.add_markdown("starting...")
+            reset = server.gui.add_button("Reset plant", icon=viser.Icon.REFRESH)
+
+        @self._plant_dropdown.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if event.client is None:  # set by the viewer itself after a switch
+                return
+            name = event.target.value
+            if name == self._runtime.plant:
+                return
+            try:
+                self._runtime.switch_plant(name)
+            except ValueError as err:
+                self._notify(event, "Plant not switched", str(err))
+
+        @reset.on_click
+        def _(_event: viser.GuiEvent) -> None:
+            self._runtime.reset()
+
+    def _build_plant_view(self, snap: Snapshot) -> None:
+        """Load the URDF and build the sliders, payload buttons and plot of one plant."""
+        server = self._server
+        assert server is not None
+        info = snap.info
+        t0 = time.perf_counter()
+        urdf_model = self._urdf_cache.get(info.urdf_path)
+        if urdf_model is None:
+            urdf_model = self._urdf_cache[info.urdf_path] = load_urdf(info.urdf_path)
+        # Own the root frame: removing it removes the whole robot in one go
+        # (ViserUrdf.remove() removes children twice and warns).
+        root = server.scene.add_frame("/robot", show_axes=False)
+        urdf = ViserUrdf(server, urdf_model, root_node_name="/robot")
+        actuated = list(urdf.get_actuated_joint_names())
+        missing = [name for name in info.joint_names if name not in actuated]
+        if missing:
+            logger.warning("joints %s of %s are not in its URDF; not shown", missing, info.name)
+        cfg_index = np.array([actuated.index(n) if n in actuated else -1 for n in info.joint_names])
+        self._aim_camera(server, urdf_model, info.name)
+
+        folder = server.gui.add_folder(f"Command: {info.name}", order=1)
+        view = _PlantView(
+            serial=snap.plant_serial,
+            info=info,
+            root=root,
+            urdf=urdf,
+            cfg_index=cfg_index,
+            n_cfg=len(actuated),
+            folder=folder,
+        )
+        with folder:
+            view.sliders = self._add_input_sliders(snap)
+            attach_kg = payload_to_attach_kg(info)
+            attach = server.gui.add_button(_payload_label(attach_kg), icon=viser.Icon.WEIGHT)
+            detach = server.gui.add_button("Detach payload")
+            view.plot = self._add_plot(snap)
+
+        @attach.on_click
+        def _(event: viser.GuiEvent) -> None:
+            self._set_payload(event, attach_kg)
+
+        @detach.on_click
+        def _(event: viser.GuiEvent) -> None:
+            self._set_payload(event, 0.0)
+
+        self._view = view
+        self._update_scene(snap, force=True)
+        logger.info("viewer shows %s (%.2f s to load)", info.name, time.perf_counter() - t0)
+
+    def _add_input_sliders(self, snap: Snapshot) -> list[viser.GuiSliderHandle]:
+        """One slider per input, grouped by joint; returned in the order of ``u``.
+
+        Pneumatic plants get chamber pressures in kPa ("J2 p+ (kPa)"), Baxter
+        gets q_des in degrees; ranges are ``info.u_min .. info.u_max`` and each
+        starts at the plant's current input (its ``rest_input()`` after a build).
+        """
+        server = self._server
+        assert server is not None
+        info = snap.info
+        pressure = info.input_kind == InputKind.PRESSURE
+        scale = 1.0 if pressure else 180.0 / math.pi
+        labels = [_input_label(info, i) for i in range(info.n_inputs)]
+        display_order = sorted(range(info.n_inputs), key=lambda i: _input_sort_key(info, i))
+        sliders: dict[int, viser.GuiSliderHandle] = {}
+        for i in display_order:
+            # Ends rounded inwards to 0.1 so the marks read well (a limit within
+            # 1e-4 of a round value snaps to it; the callback clips to the limit).
+            lo = math.ceil(float(info.u_min[i]) * scale * 10.0 - 1e-3) / 10.0
+            hi = math.floor(float(info.u_max[i]) * scale * 10.0 + 1e-3) / 10.0
+            slider = server.gui.add_slider(
+                labels[i],
+                min=lo,
+                max=hi,
+                step=0.5,
+                initial_value=float(np.clip(float(snap.u[i]) * scale, lo, hi)),
+                hint=f"open-loop input {info.input_names[i]}, {lo:g} .. {hi:g}",
+            )
+            slider.on_update(self._slider_callback(snap.plant_serial, i, scale))
+            sliders[i] = slider
+        return [sliders[i] for i in range(info.n_inputs)]
+
+    def _slider_callback(self, serial: int, index: int, scale: float):
+        """A callback that writes element ``index`` of the command (other elements kept)."""
+
+        def on_update(event: viser.GuiEvent) -> None:
+            if event.client is None:  # moved by the viewer to follow the runtime
+                return
+            # viser runs callbacks in a thread pool: serialize the read-modify-write
+            # so two sliders moved together do not undo each other.
+            with self._command_lock:
+                snap = self._runtime.snapshot()
+                if snap.plant_serial != serial:  # a slider of a plant that is gone
+                    return
+                lo, hi = snap.info.u_min[index], snap.info.u_max[index]
+                u = snap.u
+                u[index] = float(np.clip(event.target.value / scale, lo, hi))
+                try:
+                    self._runtime.set_command(u)
+                except ValueError as err:
+                    self._notify(event, "Command refused", str(err))
+
+        return on_update
+
+    def _add_plot(self, snap: Snapshot) -> viser.GuiUplotHandle:
+        server = self._server
+        assert server is not None
+        names = snap.info.joint_names
+        history = self._runtime.history()
+        data = self._plot_data(history.t_s, history.q_rad)
+        series = [viser.uplot.Series(label="t (s)")]
+        for i, name in enumerate(names):
+            series.append(
+                viser.uplot.Series(
+                    label=f"{name} (deg)", stroke=_PLOT_COLORS[i % len(_PLOT_COLORS)], width=2
+                )
+            )
+        return server.gui.add_uplot(
+            data=data,
+            series=tuple(series),
+            title="Joint angles (deg)",
+            scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
+            legend=viser.uplot.Legend(show=True),
+            aspect=1.4,
+        )
+
+    @staticmethod
+    def _plot_data(t_s: np.ndarray, q_rad: np.ndarray) -> tuple[np.ndarray, ...]:
+        if len(t_s) >= 2:
+            keep = t_s >= t_s[-1] - _PLOT_WINDOW_S
+            t_s, q_rad = t_s[keep], q_rad[keep]
+        if len(t_s) < 2:  # uPlot wants at least two points
+            t_s = np.array([0.0, 1e-3]) if len(t_s) == 0 else np.array([t_s[0], t_s[0] + 1e-3])
+            q_rad = np.zeros((2, q_rad.shape[1])) if len(q_rad) == 0 else np.repeat(q_rad[:1], 2, 0)
+        q_deg = np.rad2deg(q_rad)
+        return (t_s, *(q_deg[:, j] for j in range(q_deg.shape[1])))
+
+    def _remove_plant_view(self) -> None:
+        view, self._view = self._view, None
+        if view is None:
+            return
+        view.folder.remove()
+        view.root.remove()
+
+    @staticmethod
+    def _aim_camera(server: viser.ViserServer, urdf_model: yourdfpy.URDF, name: str) -> None:
+        """Lay a floor grid under the robot and point the camera at it from the front-right."""
+        try:
+            lo, hi = np.asarray(urdf_model.scene.bounds, dtype=float)
+        except (AttributeError, TypeError, ValueError):
+            return
+        center = (lo + hi) / 2.0
+        extent = float(max(np.linalg.norm(hi - lo), 0.3))
+        server.scene.add_grid(
+            "/grid",
+            width=2.0 * extent,
+            height=2.0 * extent,
+            cell_size=0.1,
+            section_size=0.5,
+            position=(float(center[0]), float(center[1]), float(lo[2])),
+        )
+        direction = np.asarray(_CAMERA_DIRECTIONS.get(name, (1.1, -1.1, 0.6)), dtype=float)
+        position = center + extent * direction
+        server.initial_camera.look_at = tuple(center)
+        server.initial_camera.position = tuple(position)
+        for client in server.get_clients().values():
+            client.camera.look_at = tuple(center)
+            client.camera.position = tuple(position)
+
+    # ------------------------------------------------------------------ helpers
+
+    def _set_payload(self, event: viser.GuiEvent, kg: float) -> None:
+        try:
+            self._runtime.set_payload(kg)
+        except ValueError as err:
+            self._notify(event, "Payload refused", str(err))
+
+    @staticmethod
+    def _notify(event: viser.GuiEvent, title: str, body: str) -> None:
+        logger.warning("%s: %s", title, body)
+        if event.client is not None:
+            event.client.add_notification(title, body, auto_close_seconds=5.0, color="red")
+
+    # ------------------------------------------------------------------ updates
+
+    def _run(self) -> None:
+        next_gui_s = 0.0
+        while not self._stop_event.is_set():
+            t_start = time.perf_counter()
+            try:
+                snap = self._runtime.snapshot()
+                view = self._view
+                if view is None or view.serial != snap.plant_serial:
+                    self._switch_view(snap)
+                else:
+                    self._update_scene(snap)
+                    if t_start >= next_gui_s:
+                        next_gui_s = t_start + self._gui_period_s
+                        self._update_gui(snap)
+            except Exception:  # never let a GUI hiccup kill the view thread
+                logger.exception("viewer update failed")
+                self._stop_event.wait(1.0)
+            self._stop_event.wait(max(0.0, self._scene_period_s - (time.perf_counter() - t_start)))
+
+    def _switch_view(self, snap: Snapshot) -> None:
+        self._remove_plant_view()
+        if self._plant_dropdown is not None:
+            self._plant_dropdown.value = snap.plant
+        self._build_plant_view(snap)
+
+    def _update_scene(self, snap: Snapshot, *, force: bool = False) -> None:
+        """Move the 3D model to the measured joint angles (skipped when unchanged)."""
+        view = self._view
+        if view is None or view.serial != snap.plant_serial:
+            return
+        q_rad = snap.measurement.q_rad
+        if not force and view.last_q_rad is not None:
+            if np.max(np.abs(q_rad - view.last_q_rad), initial=0.0) < 1e-5:
+                return
+        if not np.all(np.isfinite(q_rad)):
+            return
+        cfg = np.zeros(view.n_cfg)
+        shown = view.cfg_index >= 0
+        cfg[view.cfg_index[shown]] = q_rad[shown]
+        view.urdf.update_cfg(cfg)
+        view.last_q_rad = q_rad.copy()
+
+    def _update_gui(self, snap: Snapshot) -> None:
+        """Refresh the plot, the status line, and slider positions from the runtime."""
+        view = self._view
+        if view is None or view.serial != snap.plant_serial:
+            return
+        if view.plot is not None:
+            history = self._runtime.history()
+            if history.q_rad.shape[1:] == (view.info.n_joints,):
+                view.plot.data = self._plot_data(history.t_s, history.q_rad)
+        if self._status is not None:
+            stats = snap.stats
+            self._status.content = (
+                f"**{snap.plant}** · sim t = {snap.measurement.t_s:.1f} s  \n"
+                f"loop {stats.loop_rate_hz:.0f} Hz · RTF {stats.real_time_factor:.2f} · "
+                f"payload {snap.payload_kg:.2f} kg"
+            )
+        self._sync_sliders(view, snap)
+
+    @staticmethod
+    def _sync_sliders(view: _PlantView, snap: Snapshot) -> None:
+        """Follow commands that came from elsewhere (REST API, reset)."""
+        if len(snap.u) != len(view.sliders):
+            return
+        scale = 1.0 if view.info.input_kind == InputKind.PRESSURE else 180.0 / math.pi
+        now = time.time()
+        for slider, u_i in zip(view.sliders, snap.u):
+            target = float(u_i) * scale
+            if abs(slider.value - target) <= 0.5 * slider.step:
+                continue
+            if now - slider.update_timestamp < _USER_GRACE_S:
+                continue
+            slider.value = float(np.clip(target, slider.min, slider.max))

@@ -1,0 +1,138 @@
+"""Shared helpers for the console tests: free ports and a `softarm serve` subprocess."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import queue
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def port_is_free(port: int) -> bool:
+    """Nothing listens on 127.0.0.1:port and a new server could bind it.
+
+    Binding uses SO_REUSEADDR as uvicorn and viser do, so connections left in
+    TIME_WAIT by a server that just closed them do not count as "taken".
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(1.0)
+        if probe.connect_ex(("127.0.0.1", port)) == 0:
+            return False
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+@dataclass
+class ServeProcess:
+    """A running ``softarm serve`` and what it printed."""
+
+    proc: subprocess.Popen
+    api_port: int
+    viser_port: int
+    lines: list[str] = field(default_factory=list)
+    _queue: queue.Queue = field(default_factory=queue.Queue)
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.api_port}"
+
+    def output(self) -> str:
+        self._drain()
+        return "".join(self.lines)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self.lines.append(self._queue.get_nowait())
+            except queue.Empty:
+                return
+
+    def wait_for_line(self, pattern: str, timeout_s: float = 90.0) -> re.Match[str]:
+        """The first printed line matching ``pattern``; fails if the process exits first."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        while time.monotonic() < deadline:
+            self._drain()
+            for line in self.lines[seen:]:
+                match = regex.search(line)
+                if match:
+                    return match
+            seen = len(self.lines)
+            if self.proc.poll() is not None and self._queue.empty():
+                self._drain()
+                pytest.fail(f"softarm serve exited ({self.proc.returncode}) before printing "
+                            f"{pattern!r}:\n{self.output()}")
+            time.sleep(0.05)
+        pytest.fail(f"softarm serve did not print {pattern!r} in {timeout_s} s:\n{self.output()}")
+
+    def interrupt(self, timeout_s: float = 15.0) -> int:
+        """Send SIGINT (Ctrl-C) and return the exit status."""
+        self.proc.send_signal(signal.SIGINT)
+        return self.proc.wait(timeout=timeout_s)
+
+
+def _pump(stream, sink: queue.Queue) -> None:
+    for line in iter(stream.readline, ""):
+        sink.put(line)
+    stream.close()
+
+
+@contextlib.contextmanager
+def run_serve(*extra_args: str, api_port: int | None = None, viser_port: int | None = None
+              ) -> Iterator[ServeProcess]:
+    """Start ``python -m console.cli serve`` on free ports; kill it if the test did not stop it."""
+    api_port = api_port or free_port()
+    viser_port = viser_port or free_port()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "console.cli", "serve", "--port", str(api_port),
+           "--viser-port", str(viser_port), *extra_args]
+    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    served = ServeProcess(proc, api_port, viser_port)
+    threading.Thread(target=_pump, args=(proc.stdout, served._queue), daemon=True).start()
+    try:
+        yield served
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+@pytest.fixture
+def artifacts_dir() -> Path:
+    """test-artifacts/ at the repository root (gitignored)."""
+    path = REPO_ROOT / "test-artifacts"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@pytest.fixture
+def start_serve():
+    """``start_serve(*args)``: a context manager running ``softarm serve`` (see :func:`run_serve`)."""
+    return run_serve

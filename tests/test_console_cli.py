@@ -1,0 +1,87 @@
+"""`softarm serve` as an operator runs it: URLs printed, Ctrl-C and SIGTERM stop it cleanly."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import urllib.request
+
+from conftest import REPO_ROOT, free_port, port_is_free
+
+
+def get_json(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=10) as response:
+        return json.load(response)
+
+
+def test_serve_prints_its_urls_and_stops_on_ctrl_c(start_serve) -> None:
+    with start_serve("--plant", "grub") as served:
+        console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
+        viser_url = served.wait_for_line(r"3D view:\s+(\S+)").group(1)
+        assert console_url == f"http://127.0.0.1:{served.api_port}/"
+        assert viser_url == f"http://127.0.0.1:{served.viser_port}"
+        health = get_json(f"{served.base_url}/api/health")
+        assert health["status"] == "ok"
+        assert health["plant"] == "grub"
+        assert health["viser_url"] == viser_url
+        with urllib.request.urlopen(viser_url, timeout=10) as response:
+            assert response.status == 200  # viser serves its client
+
+        assert served.interrupt(timeout_s=15) == 0, served.output()
+        assert "Traceback" not in served.output()
+        assert port_is_free(served.api_port)
+        assert port_is_free(served.viser_port)
+
+
+def test_serve_stops_on_sigterm(start_serve) -> None:
+    with start_serve() as served:
+        served.wait_for_line(r"operator page:")
+        assert get_json(f"{served.base_url}/api/health")["plant"] == "king-louie"  # the default
+        served.proc.send_signal(signal.SIGTERM)
+        assert served.proc.wait(timeout=15) == 0, served.output()
+        assert port_is_free(served.api_port)
+        assert port_is_free(served.viser_port)
+
+
+def test_a_busy_viser_port_moves_viser_to_the_next_free_one(start_serve) -> None:
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        taken = squatter.getsockname()[1]
+        with start_serve(viser_port=taken) as served:
+            viser_url = served.wait_for_line(r"3D view:\s+(\S+)").group(1)
+            actual = int(viser_url.rsplit(":", 1)[1])
+            assert actual != taken
+            assert get_json(f"{served.base_url}/api/health")["viser_url"] == viser_url
+            assert served.interrupt() == 0, served.output()
+            assert port_is_free(actual)
+
+
+def test_a_busy_api_port_fails_with_a_clear_message() -> None:
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        taken = squatter.getsockname()[1]
+        viser_port = free_port()
+        result = subprocess.run(
+            [sys.executable, "-m", "console.cli", "serve", "--port", str(taken),
+             "--viser-port", str(viser_port)],
+            cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+        )
+    assert result.returncode == 1
+    assert f"127.0.0.1:{taken}" in result.stderr
+    assert "--port" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert port_is_free(viser_port)  # nothing else was started
+
+
+def test_unknown_plant_is_refused_by_the_cli() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "console.cli", "serve", "--plant", "pr2"],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 2
+    assert "pr2" in result.stderr and "king-louie" in result.stderr
