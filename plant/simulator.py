@@ -279,6 +279,18 @@ class SimulatedPlant:
         for _ in range(int(round(duration_s / self.config.dt_s))):
             self.step()
 
+    def advance_to(self, t_s: float) -> None:
+        """Integrate up to the last physics step at or before ``t_s``.
+
+        A controller running at a rate that is not a divisor of the physics
+        rate (300 Hz over 1 kHz) calls this with its own tick times, so plant
+        time never drifts from controller time; each command then takes effect
+        at the first physics step after it is written, as on the real valves.
+        """
+        target = int(np.floor(t_s / self.config.dt_s + 1e-9))
+        for _ in range(target - self._step_count):
+            self.step()
+
     def _dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         xd = self.true_model.xdot(x, u)
         if self._pneumatic and self._valve_effects:

@@ -262,3 +262,12 @@ def test_bad_simulator_settings_are_clear_errors() -> None:
         SimulatedPlant.create("grub", config=SimConfig(payload_schedule=((1.0, -2.0),)))
     with pytest.raises(plant.UnknownPlantError):
         SimulatedPlant.create("nightcrawler")
+
+
+def test_advance_to_keeps_plant_time_on_the_controller_clock() -> None:
+    """300 Hz ticks over a 1 kHz simulator: no drift after many ticks."""
+    sim = SimulatedPlant.create("grub")
+    for k in range(1, 301):
+        sim.advance_to(k / 300.0)
+        assert k / 300.0 - sim.dt_s < sim.t_s <= k / 300.0 + 1e-12
+    assert sim.t_s == pytest.approx(1.0)
