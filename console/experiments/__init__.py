@@ -1,0 +1,1 @@
+"""Headless experiments: TOML files, the runner, the report."""
