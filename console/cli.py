@@ -1,10 +1,12 @@
 """The ``softarm`` command line.
 
-Subcommands (more to come: ``experiment``, ``bench``, ``recordings``; each is an
-``add_<name>_parser`` function that registers its arguments and a handler)::
+Subcommands (each an ``add_<name>_parser`` function that registers its
+arguments and a handler)::
 
     softarm serve [--plant grub|king-louie|baxter] [--host 127.0.0.1]
                   [--port 8000] [--viser-port 8080] [-v]
+    softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
+    softarm bench [--json FILE] [--ticks N] [--quick]
 
 Heavy modules (numpy, viser, uvicorn) are imported inside the handlers, after
 :func:`main` has set the process environment (one BLAS thread: the loop's
@@ -81,6 +83,104 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_serve)
 
 
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    """Run a headless experiment, print its table, write its outputs."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from console.experiments.runner import format_table, run_experiment
+    from console.experiments.schema import ExperimentError, load_experiment, named_experiments
+
+    if args.list:
+        for name, path in named_experiments().items():
+            print(f"{name:20} {path}")
+        return 0
+    if not args.name:
+        print("softarm experiment: give NAME_OR_FILE, or --list", file=sys.stderr)
+        return 2
+    try:
+        experiment = load_experiment(args.name, args.set)
+    except ExperimentError as err:
+        print(f"softarm experiment: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("recordings") / "experiments" / experiment.name
+    bars: dict[str, tqdm] = {}
+
+    def progress(label: str, done: int, total: int) -> None:
+        bar = bars.get(label)
+        if bar is None:
+            bar = bars[label] = tqdm(total=total, desc=f"{label:>16}", unit="tick", leave=True, file=sys.stderr)
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    try:
+        doc = run_experiment(experiment, out, progress=progress, record=not args.no_record)
+    except ExperimentError as err:
+        print(f"softarm experiment: {err}", file=sys.stderr)
+        return 2
+    print(format_table(doc))
+    print(f"\nwrote {out / 'metrics.json'} and the plots and recordings beside it")
+    return 0
+
+
+def add_experiment_parser(subparsers: argparse._SubParsersAction) -> None:
+    """``softarm experiment``: a headless experiment from a TOML file or a shipped name."""
+    p = subparsers.add_parser(
+        "experiment",
+        parents=[_common_options()],
+        help="run a headless experiment and print its table beside the thesis's",
+        description="Run a headless experiment (a shipped name, see --list, or a TOML file): prints a "
+        "table with the thesis's numbers beside ours and writes metrics.json, PNG plots and one rerun "
+        "recording per run into --out.",
+    )
+    p.add_argument("name", nargs="?", metavar="NAME_OR_FILE", help="a shipped experiment name or a TOML file")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: recordings/experiments/NAME)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE",
+        help="override a key by its dotted path, e.g. --set seed=3 --set plant.payload_kg=1.36 (repeatable)",
+    )
+    p.add_argument("--list", action="store_true", help="list the shipped experiments")
+    p.add_argument("--no-record", action="store_true", help="skip the .rrd recordings")
+    p.set_defaults(handler=_cmd_experiment)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    """Controller step times and simulator speed, side by side in one run."""
+    from pathlib import Path
+
+    from console.bench import HEADER, format_bench, format_row, run_bench
+
+    print(HEADER, flush=True)
+    doc = run_bench(
+        ticks=args.ticks, json_path=Path(args.json) if args.json else None,
+        on_row=lambda row: print(format_row(row), flush=True),
+        **({"baxter_joints": (1, 3, 7)} if args.quick else {}),
+    )
+    print("\n".join(format_bench(doc).splitlines()[len(doc["controllers"]) + 1 :]))
+    if args.json:
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
+    """``softarm bench``: medians and ratios of the controllers' step times."""
+    p = subparsers.add_parser(
+        "bench",
+        parents=[_common_options()],
+        help="time TS/FS/CT-MPC steps and the simulator, side by side in one run",
+        description="Time the full control step (linearize + discretize + build + solve) of TS-, FS- and "
+        "CT-MPC on Baxter with 1 to 7 joints (T_c = 20) and King Louie (T_c = 35), per QP backend, in closed "
+        "loop against the simulator; print medians, p99s, solver time and the FS/CT and TS/CT ratios, and "
+        "the simulator's real-time factor per plant.",
+    )
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--ticks", type=int, default=400, help="control ticks per configuration (default: %(default)s)")
+    p.add_argument("--quick", action="store_true", help="Baxter with 1, 3 and 7 joints only")
+    p.set_defaults(handler=_cmd_bench)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``softarm`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(
@@ -88,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     add_serve_parser(subparsers)
+    add_experiment_parser(subparsers)
+    add_bench_parser(subparsers)
     return parser
 
 

@@ -80,13 +80,18 @@ class CondensedMPC:
         n_states, n_inputs: size of each problem's state and input.
         batch: number of problems solved together (joints for CT).
         backend: "daqp" or "osqp".
+        shortcut: take the unconstrained minimizer where it respects the bounds
+            (exact); ``False`` sends every problem to the solver (for benchmarks).
     """
 
-    def __init__(self, horizon: int, n_states: int, n_inputs: int, batch: int, backend: str = "daqp") -> None:
+    def __init__(
+        self, horizon: int, n_states: int, n_inputs: int, batch: int, backend: str = "daqp", shortcut: bool = True
+    ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.horizon, self.nx, self.nu, self.batch = horizon, n_states, n_inputs, batch
         self.backend = backend
+        self.shortcut = shortcut
         n_var = horizon * n_inputs
         self._solvers: list[BoxQPSolver] = [make_solver(backend, n_var) for _ in range(batch)]
         # Block-Toeplitz gather: block (k, j) of the input-to-state map is A^(k-j) B.
@@ -171,6 +176,8 @@ class CondensedMPC:
 
         # Unconstrained minimizers; where they respect the bounds they are optimal.
         try:
+            if not self.shortcut:
+                raise np.linalg.LinAlgError
             plans = np.linalg.solve(h, -f[..., None])[..., 0]
             unconstrained = np.all((plans >= lb - 1e-9) & (plans <= ub + 1e-9) & np.isfinite(plans), axis=1)
         except np.linalg.LinAlgError:

@@ -57,6 +57,8 @@ class LinearizedMPC:
         weights: per controlled joint; defaults to the thesis's.
         joints: controlled joints, 0-based (default all).
         backend: QP backend, "daqp" (default) or "osqp".
+        shortcut: skip the solver where the unconstrained plan respects the
+            bounds (exact; off only to benchmark the solvers).
     """
 
     def __init__(
@@ -68,6 +70,7 @@ class LinearizedMPC:
         weights: MPCWeights | None = None,
         joints: Sequence[int] | None = None,
         backend: str = "daqp",
+        shortcut: bool = True,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown linearization {method!r}; choose one of {', '.join(METHODS)}")
@@ -86,7 +89,7 @@ class LinearizedMPC:
         self._input_idx = self._arrange(inputs)
         self._q_pos = 1  # q is the second state of each joint (Eq 3.24, 3.32)
         batch, m = self._state_idx.shape
-        self._mpc = CondensedMPC(self.horizon, m, self._input_idx.shape[1], batch, backend)
+        self._mpc = CondensedMPC(self.horizon, m, self._input_idx.shape[1], batch, backend, shortcut)
         self.backend = backend
         self.set_weights(weights or default_weights(model, self.joints))
         self.u_applied: np.ndarray | None = None

@@ -12,7 +12,8 @@ with H dense and positive definite. Two backends solve it:
   (``softarm bench``), so it is the default.
 - ``osqp``: OSQP 1.x, ADMM on the sparse form; the workspace is set up
   once and then updated in place (``update(Px=, q=, l=, u=)``), warm-started
-  with ``warm_start(x=)``.
+  with ``warm_start(x=)``. Polishing is off: on problems with no active
+  bound it only prints a notice on stdout; the tolerance is tight instead.
 
 A solver never raises on a hard problem: it returns a :class:`QPSolution`
 with ``ok=False`` and a status, and the MPC decides what to send instead.
@@ -42,7 +43,7 @@ class QPSolution:
     ok: bool
     status: str
     iterations: int
-    solve_time_s: float  # the solver's own time, as it reports it
+    solve_time_s: float  # wall time of the solver call(s), wrapper included
 
 
 class BoxQPSolver(Protocol):
@@ -92,7 +93,7 @@ class DaqpSolver:
         ok = flag in (1, 2) and x.shape == (self.n,) and bool(np.all(np.isfinite(x)))
         status = {1: "solved", 2: "solved (soft)", -1: "infeasible", -3: "cycling", -4: "unbounded",
                   -5: "iteration limit", -6: "nonconvex"}.get(int(flag), f"exit flag {flag}")
-        return QPSolution(x, ok, status, int(info.get("iterations", 0)), float(info.get("solve_time", 0.0)))
+        return QPSolution(x, ok, status, int(info.get("iterations", 0)), time.perf_counter() - t0)
 
 
 class OsqpSolver:
@@ -100,7 +101,7 @@ class OsqpSolver:
 
     name = "osqp"
 
-    def __init__(self, n: int, eps: float = 1e-7, max_iter: int = 4000) -> None:
+    def __init__(self, n: int, eps: float = 1e-8, max_iter: int = 10000) -> None:
         self.n = n
         self.eps = eps
         self.max_iter = max_iter
@@ -122,7 +123,7 @@ class OsqpSolver:
                 self._solver = osqp.OSQP()
                 self._solver.setup(
                     P=p, q=f, A=sp.identity(self.n, format="csc"), l=lb, u=ub, verbose=False,
-                    warm_starting=True, polishing=True, eps_abs=self.eps, eps_rel=self.eps,
+                    warm_starting=True, polishing=False, eps_abs=self.eps, eps_rel=self.eps,
                     max_iter=self.max_iter,
                 )
             else:
@@ -137,7 +138,7 @@ class OsqpSolver:
         x = np.asarray(result.x, dtype=float)
         solved = info.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
         ok = bool(solved and x.shape == (self.n,) and np.all(np.isfinite(x)))
-        return QPSolution(x, ok, str(info.status), int(info.iter), float(info.solve_time + info.setup_time))
+        return QPSolution(x, ok, str(info.status), int(info.iter), time.perf_counter() - t0)
 
 
 def make_solver(backend: str, n: int) -> BoxQPSolver:

@@ -88,6 +88,7 @@ def _grub() -> PneumaticArm:
         # (grub_tip, 0.271 m) is the other useful place (see PAYLOAD_MOUNTS).
         payload_mount=GRUB_PAYLOAD_MOUNTS["com"],
         max_payload_kg=3 * LB_KG,  # thesis (the Grub moved a 3 lb payload)
+        end_effector_frame="grub_tip",
     )
 
 
@@ -125,17 +126,21 @@ def _king_louie() -> PneumaticArm:
         urdf_path=urdf,
         payload_mount=PayloadMount("kl_hand_tip"),  # URDF (0.16 m past the wrist)
         max_payload_kg=3 * LB_KG,  # thesis ("three pounds is approximately the max payload")
+        end_effector_frame="kl_hand_tip",
     )
 
 
 def _baxter() -> ImpedanceArm:
     urdf = baxter_urdf_path()
     params = ImpedanceParams(
-        # assumed (low gains, open-loop natural frequencies 0.5-2 Hz: "very low,
-        # causing the arm to be intentionally underdamped"; the thesis gives no values)
-        kp_nm_rad=np.array([50.0, 50.0, 15.0, 15.0, 4.0, 4.0, 2.0]),
-        # assumed (damping ratios 0.05-0.15 at q = 0: intentionally underdamped)
-        kd_nms_rad=np.array([2.0, 2.0, 0.3, 0.3, 0.05, 0.05, 0.03]),
+        # assumed: the thesis gives no values. Stiffness for open-loop natural
+        # frequencies of about 10 rad/s (1.6 Hz) at q = 0, the speed its Fig 3.2
+        # and Table 3.2 imply (rise times near 0.1 s under MPC with a 0.1 s
+        # horizon), far below Baxter's own position-control stiffness.
+        kp_nm_rad=np.array([400.0, 350.0, 15.0, 80.0, 5.0, 10.0, 4.0]),
+        # assumed: damping ratios about 0.1 at q = 0 ("very low, causing the arm
+        # to be intentionally underdamped", Sec 3.1.1).
+        kd_nms_rad=np.array([8.4, 7.0, 0.25, 1.6, 0.1, 0.19, 0.08]),
     )
     return ImpedanceArm(
         name="baxter",
@@ -144,6 +149,7 @@ def _baxter() -> ImpedanceArm:
         urdf_path=urdf,
         payload_mount=PayloadMount("right_endpoint"),  # URDF (the gripper's end point)
         max_payload_kg=2.2,  # assumed (Rethink Robotics' published payload for Baxter)
+        end_effector_frame="right_endpoint",
     )
 
 

@@ -50,6 +50,7 @@ class ArmModel(ABC):
         viewer_urdf_path: URDF for the 3D view (may contain more joints).
         payload_mount: where a payload attaches.
         max_payload_kg: the largest payload accepted.
+        end_effector_frame: the URDF frame at the tip of the arm.
     """
 
     input_kind: ClassVar[InputKind]
@@ -62,6 +63,7 @@ class ArmModel(ABC):
         urdf_path: Path,
         payload_mount: PayloadMount,
         max_payload_kg: float,
+        end_effector_frame: str,
         viewer_urdf_path: Path | None = None,
     ) -> None:
         self.name = name
@@ -71,6 +73,7 @@ class ArmModel(ABC):
         self.viewer_urdf_path = viewer_urdf_path or urdf_path
         self.payload_mount = payload_mount
         self.max_payload_kg = max_payload_kg
+        self.end_effector_frame = end_effector_frame
 
     # -- sizes and names ----------------------------------------------------
     @property
@@ -125,6 +128,10 @@ class ArmModel(ABC):
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """G(q), shape (n,), N m: joint torques that hold the links against gravity."""
         return self.body.gravity(q)
+
+    def end_effector_position(self, q: np.ndarray) -> np.ndarray:
+        """World position of :attr:`end_effector_frame`, m."""
+        return self.body.frame_position(q, self.end_effector_frame)
 
     # -- dynamics -----------------------------------------------------------
     @abstractmethod

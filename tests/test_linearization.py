@@ -29,10 +29,10 @@ def moving_state(model: plant.ArmModel, seed: int) -> tuple[np.ndarray, np.ndarr
     return x, u
 
 
-def simulate(model: plant.ArmModel, x0: np.ndarray, u: np.ndarray, duration_s: float, dt_s: float = 1e-4) -> np.ndarray:
+def simulate(model: plant.ArmModel, x0: np.ndarray, u: np.ndarray, duration_s: float, substeps: int = 40) -> np.ndarray:
     x = x0.copy()
-    for _ in range(int(round(duration_s / dt_s))):
-        x = rk4_step(model.xdot, x, u, dt_s)
+    for _ in range(substeps):
+        x = rk4_step(model.xdot, x, u, duration_s / substeps)
     return x
 
 
@@ -96,14 +96,14 @@ def test_one_step_predictions_match_the_nonlinear_model_to_first_order(name: str
     model = plant.load_model(name)
     x0, u0 = moving_state(model, 2)
     states, inputs = lin.joint_indices(model)
-    for dt in (8e-3, 1e-3):
+    for dt in (2e-3, 2.5e-4):
         truth = simulate(model, x0, u0, dt)
         ts = lin.discretize(lin.taylor_series(model, x0, u0), dt).step(x0, u0)
         fs = lin.discretize(lin.fixed_state(model, x0), dt).step(x0, u0)
         ct = lin.coupling_torque(model, x0, u0, dt).step(x0[states], u0[inputs])
         scale = np.abs(truth - x0).max()
         errors = [np.abs(ts - truth).max(), np.abs(fs - truth).max(), np.abs(ct - truth[states]).max()]
-        if dt == 8e-3:
+        if dt == 2e-3:
             coarse = errors
     fine = errors
     for e_coarse, e_fine in zip(coarse, fine):

@@ -1,0 +1,260 @@
+"""The experiment file: a TOML document, validated before anything runs.
+
+Every key is checked (unknown keys are errors that name the key), every
+number is finite, and ``--set dotted.key=value`` overrides are applied to the
+document before validation, so a typo in an override fails as loudly as one
+in the file. See the README ("Experiments") for the format.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+__all__ = [
+    "Experiment",
+    "ExperimentError",
+    "load_experiment",
+    "apply_overrides",
+    "named_experiments",
+    "NAMED_DIR",
+]
+
+NAMED_DIR = Path(__file__).parent / "named"
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+
+class ExperimentError(ValueError):
+    """A malformed or unknown experiment, or a bad override: says which key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PlantSection(_Section):
+    """The true (simulated) plant and how it differs from the nominal model."""
+
+    name: Literal["grub", "king-louie", "baxter"]
+    payload_kg: NonNegative = 0.0
+    payload_location: Literal["com", "end"] | None = None
+    joints: tuple[str, ...] | None = None  # keep a sub-arm (URDF joint names)
+    payload_schedule: tuple[tuple[NonNegative, NonNegative], ...] = ()  # (t_s, kg)
+    mass_scale: Positive | tuple[Positive, ...] = 1.0
+    inertia_scale: Positive | tuple[Positive, ...] = 1.0
+    param_scale: dict[str, Positive] = {}
+    q_noise_std_deg: NonNegative = 0.0
+    qd_noise_std_deg_s: NonNegative = 0.0
+    pressure_noise_std_kpa: NonNegative = 0.0
+    sensor_latency_s: NonNegative = 0.0
+    pressure_saturation_kpa: Positive | None = None
+    valve_flow_limit_kpa_s: Positive | None = None
+    initial_q_deg: tuple[Finite, ...] | None = None
+
+
+class ControllerModelSection(_Section):
+    """How every controller's nominal model differs from the truth (the same for all).
+
+    mass_perturbation / inertia_perturbation: each link's factor is drawn
+    uniformly from [1 - p, 1 + p] (seeded), then kept >= 0.05 so that M stays
+    invertible (p = 1 is the thesis's "up to +-100%", Fig 3.4).
+    """
+
+    payload_kg: NonNegative = 0.0
+    mass_perturbation: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    inertia_perturbation: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    param_scale: dict[str, Positive] = {}  # e.g. kd_nms_rad = 3.0 (Fig 3.5)
+
+
+class GoalSection(_Section):
+    """The goal script: steps or a sine on the listed links (numbered from 1).
+
+    Steps alternate between the pose ``offset_deg`` (a scalar, or one value per
+    joint of the plant) and ``offset + amplitude * direction`` (``direction``
+    one factor per listed link, default 1), every ``hold_s`` from ``start_s``:
+    a move between two poses when several links step at once (Fig 3.7).
+    """
+
+    kind: Literal["steps", "sine"] = "steps"
+    links: tuple[Annotated[int, Field(ge=1)], ...]
+    amplitude_deg: Finite
+    offset_deg: Finite | tuple[Finite, ...] = 0.0
+    direction: tuple[Finite, ...] | None = None
+    hold_s: Positive = 2.0  # steps: time between goal changes
+    n_steps: Annotated[int, Field(ge=1)] = 4
+    start_s: NonNegative = 0.0  # steps: time of the first goal change
+    period_s: Positive = 10.0  # sine
+
+
+class ControllerSection(_Section):
+    """One controller to run; weights are per controlled link (a scalar is broadcast)."""
+
+    name: str
+    label: str | None = None
+    weights: dict[str, Finite | tuple[Finite, ...]] = {}
+    options: dict[str, Finite] = {}
+    rate_hz: Positive | None = None
+    horizon: Annotated[int, Field(ge=1, le=500)] | None = None
+
+    @property
+    def display(self) -> str:
+        return self.label or self.name.upper()
+
+
+class TuningSection(_Section):
+    """Tune every controller with the same effort: the same ``trials`` candidate
+    weight sets (log-uniform factors on alpha, beta and gamma of every link,
+    drawn once from ``seed``) run on a shortened copy of the experiment; each
+    controller's best (lowest mean of ``objective`` over the links) is then run
+    in full as "<label> tuned". ``trials = 0`` turns tuning off."""
+
+    trials: Annotated[int, Field(ge=0, le=200)] = 0
+    factor_min: Positive = 0.1
+    factor_max: Positive = 10.0
+    duration_s: Positive | None = None  # default: the experiment's
+    objective: Literal["rms_error_deg", "goal_error_deg", "settling_time_5pct_s"] = "rms_error_deg"
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class ThesisRow(_Section):
+    """A number the thesis reports, printed beside ours."""
+
+    controller: str
+    link: Annotated[int, Field(ge=1)]
+    metric: str
+    value: Finite
+    payload_kg: NonNegative | None = None
+
+
+class ThesisSection(_Section):
+    source: str = ""
+    note: str = ""
+    rows: tuple[ThesisRow, ...] = ()
+
+
+class ModelAccuracySection(_Section):
+    """Fig 3.2: open-loop predictions of each linearization from states of the nonlinear run."""
+
+    methods: tuple[Literal["ts", "fs", "ct"], ...] = ("ts", "fs", "ct")
+    horizon_starts_s: tuple[NonNegative, ...] = (0.05, 0.2, 0.35)
+    horizon_steps: Annotated[int, Field(ge=1)] = 150
+    step_s: Positive = 0.001
+
+
+class ReportSection(_Section):
+    """Extra outputs: ``end_effector`` adds the distance of the end effector from
+    where the goal pose puts it, over time (Fig 3.7)."""
+
+    end_effector: bool = False
+    near_m: Positive = 0.05  # "reached" threshold for the time-to-goal
+
+
+class Experiment(_Section):
+    """A headless experiment (see the module docstring and the README)."""
+
+    name: str
+    description: str = ""
+    kind: Literal["closed-loop", "model-accuracy"] = "closed-loop"
+    seed: Annotated[int, Field(ge=0)] = 0
+    duration_s: Positive
+    rate_hz: Positive = 300.0
+    horizon: Annotated[int, Field(ge=1, le=500)] = 30
+    backend: Literal["daqp", "osqp"] = "daqp"
+    plant: PlantSection
+    controller_model: ControllerModelSection = ControllerModelSection()
+    goal: GoalSection
+    controllers: tuple[ControllerSection, ...] = ()
+    model_accuracy: ModelAccuracySection = ModelAccuracySection()
+    tuning: TuningSection = TuningSection()
+    report: ReportSection = ReportSection()
+    thesis: ThesisSection = ThesisSection()
+
+    @field_validator("controllers")
+    @classmethod
+    def _labels_unique(cls, v: tuple[ControllerSection, ...]) -> tuple[ControllerSection, ...]:
+        labels = [c.display for c in v]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"controller labels must be unique, got {labels}")
+        return v
+
+
+def named_experiments() -> dict[str, Path]:
+    """The experiments shipped with softarm, by name."""
+    return {p.stem: p for p in sorted(NAMED_DIR.glob("*.toml"))}
+
+
+def _parse_value(text: str) -> Any:
+    """A TOML value ('3', '0.5', 'true', '[1, 2]', '"ct-mpc"'), or the bare text as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(doc: dict, overrides: list[str]) -> dict:
+    """Apply ``dotted.key=value`` overrides; list items by index (``controllers.0.name``)."""
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ExperimentError(f"--set needs KEY=VALUE, got {item!r}")
+        value = _parse_value(raw.strip())
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ExperimentError(f"--set {key}: value must be finite, got {raw.strip()}")
+        parts = key.split(".")
+        node: Any = doc
+        for depth, part in enumerate(parts[:-1]):
+            where = ".".join(parts[: depth + 1])
+            if isinstance(node, list):
+                if not part.isdigit() or int(part) >= len(node):
+                    raise ExperimentError(f"--set {key}: {where} is not an item of a list of {len(node)}")
+                node = node[int(part)]
+            else:
+                node = node.setdefault(part, {})
+                if not isinstance(node, (dict, list)):
+                    raise ExperimentError(f"--set {key}: {where} is a value, not a table")
+        last = parts[-1]
+        if isinstance(node, list):
+            if not last.isdigit() or int(last) >= len(node):
+                raise ExperimentError(f"--set {key}: no item {last} in a list of {len(node)}")
+            node[int(last)] = value
+        else:
+            node[last] = value
+    return doc
+
+
+def _describe(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        where = ".".join(str(p) for p in e["loc"])
+        if e["type"] == "extra_forbidden":
+            lines.append(f"unknown key {where!r}")
+        else:
+            lines.append(f"{where}: {e['msg']}")
+    return "; ".join(lines)
+
+
+def load_experiment(name_or_file: str | Path, overrides: list[str] | None = None) -> Experiment:
+    """A validated experiment from a shipped name or a TOML file, with overrides applied."""
+    named = named_experiments()
+    path = named.get(str(name_or_file)) or Path(name_or_file)
+    if not path.is_file():
+        raise ExperimentError(
+            f"no experiment {str(name_or_file)!r}: not a file, and not one of {', '.join(named) or 'none'}"
+        )
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ExperimentError(f"{path}: not valid TOML: {err}") from None
+    doc = apply_overrides(doc, list(overrides or []))
+    try:
+        return Experiment.model_validate(doc)
+    except ValidationError as err:
+        raise ExperimentError(f"{path.name}: {_describe(err)}") from None
