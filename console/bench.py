@@ -63,7 +63,7 @@ def _time_controller(
     shortcut = not backend.endswith("!")
     sim = SimulatedPlant.create(name, joints=joints)
     model = plant.load_model(name, joints=joints)
-    controlled = tuple(range(model.n_joints)) if name != "king-louie" else (1, 2, 3)
+    controlled = tuple(range(model.n_joints))
     ctl = LinearizedMPC(model, method, 1.0 / rate_hz, horizon, joints=controlled, backend=backend.rstrip("!"),
                         shortcut=shortcut)
     ctl.reset(sim.u)
@@ -93,7 +93,7 @@ def bench_controllers(
     ticks: int = 400, backends: tuple[str, ...] = ("daqp", "daqp!", "osqp!"), methods: tuple[str, ...] = ("ct", "fs", "ts"),
     baxter_joints: tuple[int, ...] = tuple(range(1, 8)), on_row: Callable[[BenchRow], None] | None = None,
 ) -> list[BenchRow]:
-    """Baxter with 1..7 joints at 200 Hz, T_c = 20, and King Louie links 2-4 at 300 Hz, T_c = 35."""
+    """Baxter with 1..7 joints at 200 Hz, T_c = 20, and King Louie's 4 joints at 300 Hz, T_c = 35."""
     rows = []
     configs = [("baxter", BAXTER_RIGHT_ARM[:k], 20, 200.0) for k in baxter_joints]
     configs.append(("king-louie", None, 35, 300.0))

@@ -13,11 +13,11 @@ Eq 3.40-3.41 for the pneumatic arms (Q: alpha on q; R: beta; S: gamma with
 u_target = p_target). The states are eliminated (x_k = A^k x0 + ...), so
 each problem is a dense box QP in T * nu variables (:mod:`controllers.qp`).
 
-Two exact shortcuts keep the hot path short: the prediction matrices come
-from one pass of matrix powers shared by all problems in the stack, and a
-problem whose unconstrained minimizer already satisfies the bounds takes it
-(for a convex QP that is the constrained optimum) without calling the QP
-solver. A problem the solver fails on falls back to the previous plan,
+The condensing is a compiled loop (:func:`controllers.kernels.condense`)
+over the impulse responses A^m B of the weighted states, and an exact
+shortcut keeps the hot path short: a problem whose unconstrained minimizer
+already satisfies the bounds takes it (for a convex QP that is the
+constrained optimum) without calling the QP solver. A problem the solver fails on falls back to the previous plan,
 shifted by one step and clamped to the bounds, and is counted.
 """
 
@@ -29,9 +29,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.discretization import AffineModel
+from controllers.kernels import condense, solve_unconstrained
 from controllers.qp import BoxQPSolver, make_solver
 
 __all__ = ["QuadraticCost", "Plan", "CondensedMPC"]
+
+# Up to this many variables the compiled Cholesky beats LAPACK's call overhead (measured).
+_COMPILED_SOLVE_MAX = 96
 
 
 @dataclass(frozen=True)
@@ -94,12 +98,8 @@ class CondensedMPC:
         self.shortcut = shortcut
         n_var = horizon * n_inputs
         self._solvers: list[BoxQPSolver] = [make_solver(backend, n_var) for _ in range(batch)]
-        # Block-Toeplitz gather: block (k, j) of the input-to-state map is A^(k-j) B.
-        k, j = np.meshgrid(np.arange(horizon), np.arange(horizon), indexing="ij")
-        self._toeplitz_index = np.where(k >= j, k - j, 0)
-        self._toeplitz_mask = (k >= j).astype(float)[None, :, :, None, None]
         self._previous: np.ndarray | None = None  # (b, T, nu)
-        self._cost_cache: tuple | None = None
+        self._bounds_cache: tuple | None = None
         self.failures = 0
 
     def reset(self) -> None:
@@ -107,42 +107,12 @@ class CondensedMPC:
         self._previous = None
 
     # -- building -----------------------------------------------------------
-    def _cost_terms(self, cost: QuadraticCost, u_min: np.ndarray, u_max: np.ndarray) -> dict:
-        """Everything that depends on the weights and bounds only, cached until they change."""
-        key = (id(cost), u_min.tobytes(), u_max.tobytes())
-        if self._cost_cache is not None and self._cost_cache[0] == key:
-            return self._cost_cache[1]
-        b, t, nu = self.batch, self.horizon, self.nu
-        sel = np.flatnonzero(np.any(cost.state_weight > 0, axis=0))
-        # D' R D for the input differences u_k - u_{k-1} (u_{-1} enters f).
-        d = np.eye(t) - np.eye(t, k=-1)
-        rate_h = np.einsum("kl,bi,ij->bkilj", d.T @ d, cost.rate_weight, np.eye(nu)).reshape(b, t * nu, t * nu)
-        s_tiled = np.tile(cost.target_weight, (1, t))
-        rate_h[:, np.arange(t * nu), np.arange(t * nu)] += s_tiled
-        terms = {
-            "sel": sel,
-            "q_w": np.tile(cost.state_weight[:, sel], (1, t)),
-            "h_const": rate_h,
-            "f_const": -s_tiled * np.tile(cost.u_target, (1, t)),
-            "rate_w": cost.rate_weight,
-            "lb": np.tile(u_min, (1, t)),
-            "ub": np.tile(u_max, (1, t)),
-        }
-        self._cost_cache = (key, terms)
-        return terms
-
-    def _powers(self, a: np.ndarray) -> np.ndarray:
-        """A^0 .. A^T, (b, T+1, nx, nx), by doubling: log2(T) batched products."""
-        t = self.horizon
-        p = np.empty((self.batch, t + 1, self.nx, self.nx))
-        p[:, 0] = np.eye(self.nx)
-        p[:, 1] = a
-        have = 2  # p[:, :have] known
-        while have <= t:
-            take = min(have, t + 1 - have)
-            p[:, have : have + take] = p[:, :take] @ (p[:, have - 1] @ a)[:, None]
-            have += take
-        return p
+    def _bounds(self, u_min: np.ndarray, u_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds over the horizon, cached until they change."""
+        key = (u_min.tobytes(), u_max.tobytes())
+        if self._bounds_cache is None or self._bounds_cache[0] != key:
+            self._bounds_cache = (key, (np.tile(u_min, (1, self.horizon)), np.tile(u_max, (1, self.horizon))))
+        return self._bounds_cache[1]
 
     def solve(
         self,
@@ -158,29 +128,23 @@ class CondensedMPC:
         u_prev, u_min, u_max (b, nu). Never raises on a bad solve."""
         t0 = time.perf_counter()
         b, t, nu = self.batch, self.horizon, self.nu
-        c = self._cost_terms(cost, u_min, u_max)
-        sel = c["sel"]
-        ms = sel.size
-        powers = self._powers(model.A)
-        akb = powers[:, :t, sel] @ model.B[:, None]  # (b, T, ms, nu): rows of A^j B that are weighted
-        akw = np.cumsum(powers[:, :t, sel] @ model.w[:, None, :, None], axis=1)[..., 0]  # sum_{j<k} A^j w
-        x_free = (powers[:, 1:, sel] @ x0[:, None, :, None])[..., 0] + akw  # x_k, k = 1..T
-        gam = akb[:, self._toeplitz_index] * self._toeplitz_mask  # (b, T, T, ms, nu)
-        gam = gam.transpose(0, 1, 3, 2, 4).reshape(b, t * ms, t * nu)
-        resid = (x_free - x_ref[:, None, sel]).reshape(b, t * ms)
-        gq = gam.transpose(0, 2, 1) * c["q_w"][:, None, :]
-        h = gq @ gam + c["h_const"]
-        f = (gq @ resid[..., None])[..., 0] + c["f_const"]
-        f[:, :nu] -= c["rate_w"] * u_prev
-        lb, ub = c["lb"], c["ub"]
+        c = np.ascontiguousarray
+        h, f = condense(
+            c(model.A), c(model.B), c(model.w), c(x0), c(x_ref), c(u_prev), c(cost.state_weight),
+            c(cost.rate_weight), c(cost.target_weight), c(cost.u_target), t,
+        )
+        lb, ub = self._bounds(u_min, u_max)
 
         # Unconstrained minimizers; where they respect the bounds they are optimal.
-        try:
-            if not self.shortcut:
-                raise np.linalg.LinAlgError
-            plans = np.linalg.solve(h, -f[..., None])[..., 0]
-            unconstrained = np.all((plans >= lb - 1e-9) & (plans <= ub + 1e-9) & np.isfinite(plans), axis=1)
-        except np.linalg.LinAlgError:
+        if self.shortcut and t * nu <= _COMPILED_SOLVE_MAX:
+            plans, unconstrained = solve_unconstrained(h, f, lb, ub)
+        elif self.shortcut:  # large coupled problems: LAPACK's blocked LU is faster
+            try:
+                plans = np.linalg.solve(h, -f[..., None])[..., 0]
+                unconstrained = np.all((plans >= lb - 1e-9) & (plans <= ub + 1e-9) & np.isfinite(plans), axis=1)
+            except np.linalg.LinAlgError:
+                plans, unconstrained = np.zeros((b, t * nu)), np.zeros(b, bool)
+        else:
             plans, unconstrained = np.zeros((b, t * nu)), np.zeros(b, bool)
         ok = unconstrained.copy()
         fallback = np.zeros(b, bool)

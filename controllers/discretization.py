@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["AffineModel", "c2d", "expm"]
+from controllers.kernels import expm_stack
 
-_TAYLOR_DEGREE = 10  # with ||X|| <= 1/2 after scaling: truncation below 2e-11 relative
+__all__ = ["AffineModel", "c2d", "expm"]
 
 
 @dataclass(frozen=True)
@@ -37,23 +37,16 @@ class AffineModel:
 
 
 def expm(x: np.ndarray) -> np.ndarray:
-    """Matrix exponential of a stack of square matrices (..., m, m).
+    """Matrix exponential of a square matrix or a stack of them (..., m, m).
 
-    Scaling and squaring with a degree-10 Taylor polynomial (Horner form) in
-    batched matmuls: for the small matrices of MPC this is several times
-    faster than ``scipy.linalg.expm`` on a stack, and as accurate (tested).
+    Scaling and squaring with a degree-10 Taylor polynomial, compiled
+    (:func:`controllers.kernels.expm_stack`); as accurate as
+    ``scipy.linalg.expm`` on these matrices (tested) and much faster on the
+    small ones MPC makes.
     """
     x = np.asarray(x, dtype=float)
-    norm = np.abs(x).sum(axis=-1).max() if x.size else 0.0  # max row sum >= spectral radius
-    squarings = max(0, int(np.ceil(np.log2(norm / 0.5)))) if norm > 0.5 else 0
-    xs = x / (2.0**squarings)
-    eye = np.broadcast_to(np.eye(x.shape[-1]), x.shape)
-    result = eye + xs / _TAYLOR_DEGREE
-    for k in range(_TAYLOR_DEGREE - 1, 0, -1):
-        result = eye + (xs @ result) / k
-    for _ in range(squarings):
-        result = result @ result
-    return result
+    stack = np.ascontiguousarray(x.reshape((-1,) + x.shape[-2:]))
+    return expm_stack(stack).reshape(x.shape)
 
 
 def c2d(a: np.ndarray, b: np.ndarray, c: np.ndarray, dt_s: float) -> AffineModel:

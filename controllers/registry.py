@@ -1,7 +1,7 @@
 """Controllers by name: what experiments, the bench and the console build.
 
 Names are the contract of DESIGN.md: ``ts-mpc``, ``fs-mpc``, ``ct-mpc``,
-``integrator`` (and, as they arrive, ``nl-ctl``, ``mrac-mpc``,
+``integrator``, ``nl-ctl`` (and, as they arrive, ``mrac-mpc``,
 ``mrac-direct``). Every controller offers ``reset(u_applied)``,
 ``step(x, q_goal_rad) -> ControlOutput``, ``set_weights(weights)`` and a
 ``failures`` count.
@@ -14,12 +14,14 @@ from typing import Any, Sequence
 from controllers.gains import MPCWeights
 from controllers.integrator import IntegratorGains, IntegratorMPC
 from controllers.mpc import LinearizedMPC
+from controllers.nl_ctl import NonlinearMPC
 from plant.model import ArmModel
 
 __all__ = ["CONTROLLER_NAMES", "make_controller"]
 
 _MPC_METHOD = {"ts-mpc": "ts", "fs-mpc": "fs", "ct-mpc": "ct"}
-CONTROLLER_NAMES: tuple[str, ...] = ("ts-mpc", "fs-mpc", "ct-mpc", "integrator")
+CONTROLLER_NAMES: tuple[str, ...] = ("ts-mpc", "fs-mpc", "ct-mpc", "integrator", "nl-ctl")
+_NL_CTL_OPTIONS = ("max_iterations", "substeps", "tolerance")
 
 
 def make_controller(
@@ -32,11 +34,12 @@ def make_controller(
     joints: Sequence[int] | None = None,
     backend: str = "daqp",
     options: dict[str, Any] | None = None,
-) -> LinearizedMPC | IntegratorMPC:
+) -> LinearizedMPC | IntegratorMPC | NonlinearMPC:
     """The controller ``name`` for the nominal ``model`` (see the module docstring).
 
     ``options`` holds controller-specific settings: for ``integrator``,
-    ``ki_1_s`` and ``max_shift_deg``.
+    ``ki_1_s`` and ``max_shift_deg``; for ``nl-ctl``, ``max_iterations``,
+    ``substeps`` and ``tolerance`` (see :class:`NonlinearMPC`).
     """
     options = dict(options or {})
     if name in _MPC_METHOD:
@@ -54,4 +57,9 @@ def make_controller(
             max_shift_rad=np.deg2rad(options["max_shift_deg"]) if "max_shift_deg" in options else IntegratorGains.max_shift_rad,
         )
         return IntegratorMPC(LinearizedMPC(model, "ct", dt_s, horizon, weights, joints, backend), gains)
+    if name == "nl-ctl":
+        unknown = set(options) - set(_NL_CTL_OPTIONS)
+        if unknown:
+            raise ValueError(f"nl-ctl options are {list(_NL_CTL_OPTIONS)}, got {sorted(options)}")
+        return NonlinearMPC(model, dt_s, horizon, weights, joints, backend, **options)
     raise ValueError(f"unknown controller {name!r}; known controllers: {', '.join(CONTROLLER_NAMES)}")

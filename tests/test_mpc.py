@@ -243,3 +243,14 @@ def test_default_weights_are_the_thesis_values() -> None:
 def test_unknown_method_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="'xs'.*ts, fs, ct"):
         LinearizedMPC(plant.load_model("grub"), "xs", 0.01, 10)  # type: ignore[arg-type]
+
+
+def test_unconstrained_shortcut_leaves_indefinite_or_infeasible_problems_to_the_solver() -> None:
+    from controllers.kernels import solve_unconstrained
+
+    h = np.stack([np.diag([2.0, 1.0]), np.diag([1.0, -1.0]), np.diag([1.0, 1.0])])
+    f = np.array([[-2.0, -1.0], [0.0, 0.0], [-10.0, 0.0]])
+    lb, ub = -np.ones((3, 2)) * 2, np.ones((3, 2)) * 2
+    x, inside = solve_unconstrained(h, f, lb, ub)
+    assert inside.tolist() == [True, False, False]  # fine; not positive definite; outside the box
+    assert np.allclose(x[0], [1.0, 1.0])
