@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.kernels import expm_stack
+from controllers.kernels import c2d_affine, expm_stack
 
 __all__ = ["AffineModel", "c2d", "expm"]
 
@@ -54,6 +54,10 @@ def c2d(a: np.ndarray, b: np.ndarray, c: np.ndarray, dt_s: float) -> AffineModel
 
     Shapes: a (..., nx, nx), b (..., nx, nu), c (..., nx); batch axes broadcast.
     """
+    if a.ndim == 2 and b.ndim == 2 and c.ndim == 1:  # the control loop's case, compiled end to end
+        ad, bd, w = c2d_affine(np.ascontiguousarray(a, float), np.ascontiguousarray(b, float),
+                               np.ascontiguousarray(c, float), float(dt_s))
+        return AffineModel(ad, bd, w)
     nx, nu = a.shape[-1], b.shape[-1]
     batch = np.broadcast_shapes(a.shape[:-2], b.shape[:-2], c.shape[:-1])
     aug = np.zeros(batch + (nx + nu + 1, nx + nu + 1))

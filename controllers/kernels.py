@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["expm_stack", "condense", "solve_unconstrained"]
+__all__ = ["expm_stack", "c2d_affine", "decouple_groups", "condense", "solve_unconstrained"]
 
 _TAYLOR_DEGREE = 10
 
@@ -195,3 +195,56 @@ def solve_unconstrained(h: np.ndarray, f: np.ndarray, lb: np.ndarray, ub: np.nda
                 feasible = False
         inside[i] = feasible
     return x_out, inside
+
+
+@njit(cache=True)
+def c2d_affine(a: np.ndarray, b: np.ndarray, c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A_d, B_d, w of one affine model: exp(dt [[A, B, c], [0, 0, 0]]) split up."""
+    nx, nu = a.shape[0], b.shape[1]
+    m = nx + nu + 1
+    aug = np.zeros((1, m, m))
+    for r in range(nx):
+        for k in range(nx):
+            aug[0, r, k] = a[r, k] * dt_s
+        for k in range(nu):
+            aug[0, r, nx + k] = b[r, k] * dt_s
+        aug[0, r, m - 1] = c[r] * dt_s
+    e = expm_stack(aug)[0]
+    return e[:nx, :nx].copy(), e[:nx, nx : nx + nu].copy(), e[:nx, m - 1].copy()
+
+
+@njit(cache=True)
+def decouple_groups(
+    a: np.ndarray, b: np.ndarray, w: np.ndarray, x0: np.ndarray, u0: np.ndarray,
+    state_groups: np.ndarray, input_groups: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per group g: A_g, B_g (the entries among its own states and inputs) and
+    d_g = x1_g - A_g x0_g - B_g u0_g with x1 = A x0 + B u0 + w."""
+    g_count, m = state_groups.shape
+    mu = input_groups.shape[1]
+    nx, nu = a.shape[0], b.shape[1]
+    x1 = np.empty(nx)
+    for r in range(nx):
+        acc = w[r]
+        for k in range(nx):
+            acc += a[r, k] * x0[k]
+        for k in range(nu):
+            acc += b[r, k] * u0[k]
+        x1[r] = acc
+    a_g = np.empty((g_count, m, m))
+    b_g = np.empty((g_count, m, mu))
+    d_g = np.empty((g_count, m))
+    for g in range(g_count):
+        for r in range(m):
+            row = state_groups[g, r]
+            acc = x1[row]
+            for k in range(m):
+                v = a[row, state_groups[g, k]]
+                a_g[g, r, k] = v
+                acc -= v * x0[state_groups[g, k]]
+            for k in range(mu):
+                v = b[row, input_groups[g, k]]
+                b_g[g, r, k] = v
+                acc -= v * u0[input_groups[g, k]]
+            d_g[g, r] = acc
+    return a_g, b_g, d_g

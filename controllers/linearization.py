@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.discretization import AffineModel, c2d
+from controllers.kernels import decouple_groups
 from plant.model import ArmModel
 
 __all__ = [
@@ -97,12 +98,11 @@ def decouple(
     Shapes: state_groups (b, m), input_groups (b, mu) index arrays; returns a
     stack A (b, m, m), B (b, m, mu), w = d (b, m).
     """
-    a_g = full.A[state_groups[:, :, None], state_groups[:, None, :]]
-    b_g = full.B[state_groups[:, :, None], input_groups[:, None, :]]
-    x1 = full.A @ x0 + full.B @ u0 + full.w
-    x_g, u_g = x0[state_groups], u0[input_groups]
-    d_g = x1[state_groups] - (a_g @ x_g[..., None])[..., 0] - (b_g @ u_g[..., None])[..., 0]
-    return AffineModel(a_g, b_g, d_g)
+    c = np.ascontiguousarray
+    return AffineModel(*decouple_groups(
+        c(full.A, float), c(full.B, float), c(full.w, float), c(x0, float), c(u0, float),
+        c(state_groups, np.int64), c(input_groups, np.int64),
+    ))
 
 
 def coupling_torque(model: ArmModel, x0: np.ndarray, u0: np.ndarray, dt_s: float) -> AffineModel:

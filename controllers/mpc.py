@@ -88,6 +88,8 @@ class LinearizedMPC:
         self._state_idx = self._arrange(states)
         self._input_idx = self._arrange(inputs)
         self._q_pos = 1  # q is the second state of each joint (Eq 3.24, 3.32)
+        self._u_min = model.u_min[self._input_idx]  # per problem, fixed
+        self._u_max = model.u_max[self._input_idx]
         batch, m = self._state_idx.shape
         self._mpc = CondensedMPC(self.horizon, m, self._input_idx.shape[1], batch, backend, shortcut)
         self.backend = backend
@@ -173,9 +175,7 @@ class LinearizedMPC:
         else:
             x_ref[0, self._q_pos * len(self.joints) + np.arange(len(self.joints))] = q_goal
         u_prev = u[self._input_idx]
-        plan = self._mpc.solve(
-            model, x0, x_ref, u_prev, self._cost, m.u_min[self._input_idx], m.u_max[self._input_idx]
-        )
+        plan = self._mpc.solve(model, x0, x_ref, u_prev, self._cost, self._u_min, self._u_max)
         u_new = u.copy()
         u_new[self._input_idx] = plan.u[:, 0]
         u_new = np.clip(u_new, m.u_min, m.u_max)

@@ -153,9 +153,10 @@ class _FailingSolver:
 
 
 def test_a_failed_qp_falls_back_to_the_shifted_previous_plan(baxter3: plant.ArmModel) -> None:
-    ctl = NonlinearMPC(baxter3, 1 / 300, 10)
+    eager = ImpedanceMPCWeights(alpha=(100.0,) * 3, beta=(0.0,) * 3, gamma=(1e-3,) * 3)
+    ctl = NonlinearMPC(baxter3, 1 / 300, 10, eager)
     ctl.reset(baxter3.rest_input())
-    first = ctl.step(baxter3.rest_state(), np.full(3, 2.0))  # unreachable: bounds bind, the solver runs
+    first = ctl.step(baxter3.rest_state(), np.full(3, 2.0))  # beyond joint 2's limit: the solver runs
     assert not first.plan.unconstrained.any() and not first.plan.fallback.any()
     expected = np.concatenate([first.plan.u[0, 1:], first.plan.u[0, -1:]])
     ctl._solver = _FailingSolver()
