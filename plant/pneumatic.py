@@ -179,6 +179,25 @@ class PneumaticArm(ArmModel):
         out[2 * n :] = c.alpha * p + c.beta * u
         return out
 
+    def _linear_form(
+        self, minv: np.ndarray, d_qdd_d_qd: np.ndarray, d_qdd_d_q: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The (A, B) pair of Eq 3.16-3.17 around given acceleration blocks: the
+        pressure columns (M^-1 K_gamma), the kinematics row and the pressure
+        dynamics are the same in the Fixed-State form and the Jacobian."""
+        c = self._c
+        n = c.n
+        a = np.zeros((4 * n, 4 * n))
+        a[:n, :n] = d_qdd_d_qd
+        a[:n, n : 2 * n] = d_qdd_d_q
+        a[:n, 2 * n : 3 * n] = minv * c.gamma_plus
+        a[:n, 3 * n :] = -minv * c.gamma_minus
+        a[n : 2 * n, :n] = np.eye(n)
+        a[2 * n :, 2 * n :] = np.diag(c.alpha)
+        b = np.zeros((4 * n, 2 * n))
+        b[2 * n :, :] = np.diag(c.beta)
+        return a, b
+
     def state_matrices(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A(x) of Eq 3.16, B of Eq 3.17 and the gravity term -M^-1 G of Eq 3.13."""
         c = self._c
@@ -186,15 +205,7 @@ class PneumaticArm(ArmModel):
         qd, q = x[:n], x[n : 2 * n]
         minv = self.body.mass_matrix_inverse(q)
         coriolis = self.body.coriolis_matrix(q, qd)
-        a = np.zeros((4 * n, 4 * n))
-        a[:n, :n] = -minv @ (coriolis + np.diag(c.damping))
-        a[:n, n : 2 * n] = -minv * c.stiffness
-        a[:n, 2 * n : 3 * n] = minv * c.gamma_plus
-        a[:n, 3 * n :] = -minv * c.gamma_minus
-        a[n : 2 * n, :n] = np.eye(n)
-        a[2 * n :, 2 * n :] = np.diag(c.alpha)
-        b = np.zeros((4 * n, 2 * n))
-        b[2 * n :, :] = np.diag(c.beta)
+        a, b = self._linear_form(minv, -minv @ (coriolis + np.diag(c.damping)), -minv * c.stiffness)
         affine = np.zeros(4 * n)
         affine[:n] = -minv @ self.body.gravity(q)
         return a, b, affine
@@ -206,16 +217,7 @@ class PneumaticArm(ArmModel):
         qd, q, p = x[:n], x[n : 2 * n], x[2 * n :]
         tau = c.gamma_plus * p[:n] - c.gamma_minus * p[n:] - c.stiffness * q - c.damping * qd
         ddq_dq, ddq_dqd, minv = self.body.forward_dynamics_derivatives(q, qd, tau)
-        a = np.zeros((4 * n, 4 * n))
-        a[:n, :n] = ddq_dqd - minv * c.damping
-        a[:n, n : 2 * n] = ddq_dq - minv * c.stiffness
-        a[:n, 2 * n : 3 * n] = minv * c.gamma_plus
-        a[:n, 3 * n :] = -minv * c.gamma_minus
-        a[n : 2 * n, :n] = np.eye(n)
-        a[2 * n :, 2 * n :] = np.diag(c.alpha)
-        b = np.zeros((4 * n, 2 * n))
-        b[2 * n :, :] = np.diag(c.beta)
-        return a, b
+        return self._linear_form(minv, ddq_dqd - minv * c.damping, ddq_dq - minv * c.stiffness)
 
     def steady_state_pressure(self, p_des_kpa: np.ndarray) -> np.ndarray:
         """The pressure a chamber settles at under a constant p_des: -beta/alpha p_des."""

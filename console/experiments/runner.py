@@ -489,7 +489,8 @@ def format_table(doc: dict) -> str:
             lines.append(f"{p['method'].upper():8}{p['start_s']:>10.2f}  {cells}")
         return "\n".join(lines)
     present = [(k, h) for k, h in _COLUMNS if any(k in link for r in doc["runs"] for link in r["links"].values())]
-    header = f"{'controller':14}{'link':>5}  " + "".join(f"{h:>22}" for _, h in present) + f"{'step us (med/p99)':>22}"
+    width = max([len("controller")] + [len(r["label"]) for r in doc["runs"]]) + 2
+    header = f"{'controller':{width}}{'link':>5}  " + "".join(f"{h:>22}" for _, h in present) + f"{'step us (med/p99)':>22}"
     lines.append(header)
     for r in doc["runs"]:
         for link, m in r["links"].items():
@@ -499,7 +500,7 @@ def format_table(doc: dict) -> str:
                 cell = _fmt(m.get(key)) + (f" ({_fmt(ref)})" if ref is not None else "")
                 cells.append(f"{cell:>22}")
             st = r["solve_time_us"]
-            lines.append(f"{r['label']:14}{link:>5}  " + "".join(cells) + f"{st['median']:>13.0f} / {st['p99']:<7.0f}")
+            lines.append(f"{r['label']:{width}}{link:>5}  " + "".join(cells) + f"{st['median']:>13.0f} / {st['p99']:<7.0f}")
     if doc.get("thesis", {}).get("note"):
         lines.append(f"note: {doc['thesis']['note']}")
     return "\n".join(lines)
