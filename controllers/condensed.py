@@ -166,16 +166,6 @@ class CondensedMPC:
         self._previous = u
         return Plan(u, ok, unconstrained, fallback, status, solver_time, time.perf_counter() - t0, iterations)
 
-    @staticmethod
-    def predict(model: AffineModel, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States x_1..x_T (b, T, nx) of ``model`` from x0 (b, nx) under u (b, T, nu)."""
-        x = x0
-        out = np.empty(u.shape[:2] + x0.shape[-1:])
-        for k in range(u.shape[1]):
-            x = model.step(x, u[:, k])
-            out[:, k] = x
-        return out
-
     def _shifted_previous(self, u_prev: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray:
         """The previous plan advanced one step (last input repeated), clamped;
         without one, the input applied now held over the horizon."""
