@@ -18,7 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from plant.impedance import ImpedanceArm
 from plant.model import ArmModel
 
-__all__ = ["ImpedanceMPCWeights", "PressureMPCWeights", "MPCWeights", "default_weights", "BAXTER_TABLE_3_1"]
+__all__ = [
+    "ImpedanceMPCWeights",
+    "PressureMPCWeights",
+    "MPCWeights",
+    "default_weights",
+    "weight_tables",
+    "BAXTER_TABLE_3_1",
+]
 
 Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 
@@ -94,3 +101,36 @@ def default_weights(model: ArmModel, joints: tuple[int, ...] | None = None) -> M
     return PressureMPCWeights(
         alpha=(10.0,) * n, beta=(0.7,) * n, gamma=(5e-5,) * n, p_target_kpa=(model.params.rest_pressure_kpa,) * n
     )
+
+
+def weight_tables(
+    model: ArmModel, weights: MPCWeights, n_controlled: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cost's weights laid out per controlled joint and per state / input.
+
+    Returns (state_w (n, states per joint), rate_w (n, inputs per joint),
+    target_w (n, inputs per joint), u_target (n, inputs per joint)):
+
+    - Baxter, Eq 3.39 (x_i = [qd, q], u_i = q_des): beta on qd, alpha on q,
+      gamma on the rate of q_des, no input target.
+    - Pneumatic arms, Eq 3.40 (x_i = [qd, q, p+, p-], u_i = [p_des+, p_des-]):
+      alpha on q, beta on the rate of both desired pressures, gamma pulling both
+      towards p_target.
+
+    Raises TypeError for the other plant kind's weights and ValueError for
+    weights of another number of joints.
+    """
+    expected = ImpedanceMPCWeights if isinstance(model, ImpedanceArm) else PressureMPCWeights
+    if not isinstance(weights, expected):
+        raise TypeError(f"{model.name} takes {expected.__name__}, got {type(weights).__name__}")
+    if weights.n_joints != n_controlled:
+        raise ValueError(f"weights for {weights.n_joints} joints; this controller has {n_controlled}")
+    zeros = np.zeros(n_controlled)
+    if isinstance(weights, ImpedanceMPCWeights):
+        state_w = np.column_stack([weights.array("beta"), weights.array("alpha")])
+        return state_w, weights.array("gamma")[:, None], zeros[:, None], zeros[:, None]
+    state_w = np.column_stack([zeros, weights.array("alpha"), zeros, zeros])
+    rate_w = np.column_stack([weights.array("beta")] * 2)
+    target_w = np.column_stack([weights.array("gamma")] * 2)
+    u_target = np.column_stack([weights.array("p_target_kpa")] * 2)
+    return state_w, rate_w, target_w, u_target

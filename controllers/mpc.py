@@ -27,8 +27,7 @@ import numpy as np
 from controllers import linearization as lin
 from controllers.condensed import CondensedMPC, Plan, QuadraticCost
 from controllers.discretization import AffineModel
-from controllers.gains import ImpedanceMPCWeights, MPCWeights, PressureMPCWeights, default_weights
-from plant.impedance import ImpedanceArm
+from controllers.gains import MPCWeights, default_weights, weight_tables
 from plant.model import ArmModel
 
 __all__ = ["Method", "METHODS", "LinearizedMPC", "ControlOutput"]
@@ -105,22 +104,7 @@ class LinearizedMPC:
     # -- gains ---------------------------------------------------------------
     def set_weights(self, weights: MPCWeights) -> None:
         """Swap in new weights (takes effect at the next step)."""
-        expected = ImpedanceMPCWeights if isinstance(self.model, ImpedanceArm) else PressureMPCWeights
-        if not isinstance(weights, expected):
-            raise TypeError(f"{self.model.name} takes {expected.__name__}, got {type(weights).__name__}")
-        if weights.n_joints != len(self.joints):
-            raise ValueError(f"weights for {weights.n_joints} joints; this controller has {len(self.joints)}")
-        n = len(self.joints)
-        zeros = np.zeros(n)
-        if isinstance(weights, ImpedanceMPCWeights):  # x_i = [qd, q], u_i = q_des (Eq 3.39)
-            state_w = np.column_stack([weights.array("beta"), weights.array("alpha")])
-            rate_w = weights.array("gamma")[:, None]
-            target_w, u_target = zeros[:, None], zeros[:, None]
-        else:  # x_i = [qd, q, p+, p-], u_i = [p_des+, p_des-] (Eq 3.40)
-            state_w = np.column_stack([zeros, weights.array("alpha"), zeros, zeros])
-            rate_w = np.column_stack([weights.array("beta")] * 2)
-            target_w = np.column_stack([weights.array("gamma")] * 2)
-            u_target = np.column_stack([weights.array("p_target_kpa")] * 2)
+        state_w, rate_w, target_w, u_target = weight_tables(self.model, weights, len(self.joints))
         arranged = self._scatter_rows
         self.weights = weights
         self._cost = QuadraticCost(arranged(state_w), arranged(rate_w), arranged(target_w), arranged(u_target))

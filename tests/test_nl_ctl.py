@@ -8,6 +8,7 @@ import scipy.optimize
 
 import plant
 from controllers.condensed import Plan
+from controllers.discretization import AffineModel
 from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_weights
 from controllers.mpc import ControlOutput
 from controllers.nl_ctl import NonlinearMPC, ltv_prediction_matrix
@@ -70,8 +71,9 @@ def test_sqp_decreases_the_nonlinear_cost_monotonically_and_reaches_the_optimum(
     x0, goal = np.array([1.0, 0.6, 35.0, 35.0]), np.array([-0.6])
     u_held = grub.rest_input()
     ctl.reset(u_held)
-    u, trace, _, facts = ctl.solve(x0, ctl.goal_state(goal), ctl.shifted_previous(), u_held)
-    assert not facts["qp_failed"] and trace.converged
+    trace = ctl.solve(x0, ctl.goal_state(goal), ctl.shifted_previous(), u_held)
+    u = trace.u
+    assert not trace.qp_failed and trace.converged
     assert trace.costs.size >= 3  # a nonlinear problem: more than one Gauss-Newton step
     assert np.all(np.diff(trace.costs) <= 0.0)
     assert trace.costs[-1] < 0.7 * trace.costs[0]
@@ -92,6 +94,27 @@ def test_sqp_decreases_the_nonlinear_cost_monotonically_and_reaches_the_optimum(
     assert np.allclose(u.ravel(), refs[0].x, atol=0.5)  # kPa
 
 
+def test_the_line_search_keeps_the_descent_when_the_model_is_wrong(grub: plant.ArmModel) -> None:
+    """With a QP model whose input gain is 3x too weak the full steps overshoot;
+    the line search must cut them back so that J still falls at every iterate."""
+    weights = PressureMPCWeights(alpha=(100.0,), beta=(0.001,), gamma=(0.0,), p_target_kpa=(35.0,))
+    ctl = NonlinearMPC(grub, 0.02, 10, weights, max_iterations=8, tolerance=1e-9)
+    exact = ctl.linearize
+
+    def weak_inputs(xs, u_full):
+        ltv = exact(xs, u_full)
+        b = ltv.B / 3.0
+        w = xs[1:] - (ltv.A @ xs[:-1, :, None])[..., 0] - (b @ u_full[:, :, None])[..., 0]
+        return AffineModel(ltv.A, b, w)
+
+    ctl.linearize = weak_inputs
+    u_held = grub.rest_input()
+    result = ctl.solve(np.array([0.0, 0.1, 35.0, 35.0]), ctl.goal_state(np.array([-0.1])), ctl.shifted_previous(), u_held)
+    assert np.any(result.steps < 1.0)  # the line search had to act
+    assert np.all(np.diff(result.costs) < 0.0)
+    assert result.costs[-1] < 0.8 * result.costs[0]
+
+
 def test_zero_error_gives_zero_correction(baxter3: plant.ArmModel) -> None:
     ctl = NonlinearMPC(baxter3, 1 / 300, 30)
     ctl.reset(baxter3.rest_input())
@@ -99,7 +122,7 @@ def test_zero_error_gives_zero_correction(baxter3: plant.ArmModel) -> None:
     assert isinstance(out, ControlOutput) and isinstance(out.plan, Plan)
     assert np.allclose(out.u, baxter3.rest_input(), atol=1e-12)
     assert np.allclose(out.plan.u, 0.0, atol=1e-12)
-    assert ctl.last_trace.costs[-1] == pytest.approx(0.0, abs=1e-20)
+    assert ctl.last_result.costs[-1] == pytest.approx(0.0, abs=1e-20)
 
 
 def test_closed_loop_baxter_three_joints_reaches_a_20_deg_step(baxter3: plant.ArmModel) -> None:

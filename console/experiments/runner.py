@@ -425,7 +425,7 @@ def run_experiment(experiment: Experiment, out_dir: Path, progress: Progress | N
         runs, docs, ee_series = [], [], []
         plan = [(section, None, None) for section in experiment.controllers]
         if experiment.tuning.trials:
-            for section in experiment.controllers:
+            for section in (c for c in experiment.controllers if c.tune):
                 factors, trials = _tune(setup, section, progress)
                 tuned = section.model_copy(update={"label": f"{section.display} tuned"})
                 plan.append((tuned, factors, trials))

@@ -102,6 +102,7 @@ class ControllerSection(_Section):
     options: dict[str, Finite] = {}
     rate_hz: Positive | None = None
     horizon: Annotated[int, Field(ge=1, le=500)] | None = None
+    tune: bool = True  # take part in [tuning] when it is on
 
     @property
     def display(self) -> str:
