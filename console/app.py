@@ -2,10 +2,13 @@
 
 Every endpoint talks to a :class:`~console.runtime.Runtime` through its
 thread-safe methods, so a request never blocks the physics loop for longer than
-a copy. Bad input is answered with 422 and ``{"detail": "<readable message>"}``
-(one string, naming the field, the element and the limit), and the simulation
-goes on as before. Note that Python's JSON parser accepts ``NaN`` and
-``Infinity`` literals in request bodies: every float field here refuses them.
+a copy (a controller is built in the request's thread; it runs in the loop's).
+Bad input is answered with 422 and ``{"detail": "<readable message>"}`` (one
+string, naming the field, the element and the limit), and the simulation goes
+on as before; an open-loop command while a controller drives the plant gets
+409. Note that Python's JSON parser accepts ``NaN`` and ``Infinity`` literals
+in request bodies: every float field here refuses them (the gains are checked
+by their own schema, :mod:`controllers.gains`, which refuses them too).
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 from importlib import resources
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import swagger_ui_bundle
@@ -22,10 +25,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from controllers.goals import GoalScript
 from plant.interface import Fault
 
+from console.control import ControllerActiveError, all_gain_fields, weights_dict
+from console.goal import LiveGoal, build_sine, build_steps, parse_goal_text, resolve_joints
 from console.runtime import Runtime, Snapshot
 
 __all__ = ["create_app"]
@@ -51,6 +57,8 @@ class HealthResponse(BaseModel):
     overruns: int = Field(description="ticks in which the loop dropped a backlog")
     t_s: float = Field(description="simulated time, s")
     viser_url: str | None = Field(description="URL of the viser 3D view")
+    controller: str = Field(description='the control mode: "open-loop" or a controller name')
+    control_rate_hz: float = Field(description="control ticks per wall second over the last second (0 in open loop)")
 
 
 class StateResponse(BaseModel):
@@ -63,6 +71,9 @@ class StateResponse(BaseModel):
     u: list[float | None] = Field(description="the input the plant holds (kPa or rad)")
     payload_kg: float
     faults: list[str] = Field(description="names of plant.interface.Fault flags")
+    q_goal_rad: list[float | None] = Field(description="the goal the controller follows now, rad")
+    controller: str = Field(description='the control mode: "open-loop" or a controller name')
+    step_time_us: float | None = Field(description="wall time of the last controller step, us (null in open loop)")
 
 
 class PlantResponse(BaseModel):
@@ -101,6 +112,84 @@ class CommandRequest(BaseModel):
 
 class CommandResponse(BaseModel):
     u: list[float] = Field(description="the input the plant holds now")
+
+
+class ControllerRequest(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"name": "ct-mpc"}]})
+    name: str = Field(description='"open-loop", "ct-mpc", "fs-mpc", "ts-mpc" or "integrator"; see GET /api/controllers')
+
+
+class ControllerResponse(BaseModel):
+    name: str = Field(description="the mode asked for last")
+    active: str = Field(description="the mode the loop runs now (follows name within a tick)")
+    known: list[str] = Field(description="the modes PUT /api/controller accepts")
+    rate_hz: float = Field(description="control rate asked for (300 Hz pneumatic, 200 Hz Baxter)")
+    horizon: int = Field(description="MPC horizon T_c, steps")
+    control_rate_hz: float = Field(description="control ticks per wall second over the last second")
+    ticks: int = Field(description="control ticks since the mode was selected")
+    step_time_us: float | None = Field(description="wall time of the last controller step, us")
+    median_step_time_us: float | None = Field(description="median step time over the last second, us")
+    deadline_misses: int = Field(description="steps that took longer than the control period")
+    skipped_ticks: int = Field(description="ticks skipped because a step ran past them")
+    solver_failures: int = Field(description="QP solves that fell back to the previous plan")
+    faults: int = Field(description="steps that raised or gave an unusable command (a safe command was written)")
+    clamped_commands: int = Field(description="commands clipped to the input limits")
+    last_fault: str | None = Field(description="what went wrong last")
+
+
+# The body of PATCH /api/gains, derived from the gain schemas (controllers.gains):
+# a new gain there shows up here. The values are checked by those schemas, so
+# that the messages name the gain and the joint.
+GainsPatch = create_model(
+    "GainsPatch",
+    __config__=ConfigDict(
+        extra="allow", json_schema_extra={"examples": [{"alpha": [10.0, 12.0, 10.0, 10.0]}, {"gamma": 0.0}]}
+    ),
+    **{
+        name: (list[float] | float | None, Field(None, description=f"{description}; one value per joint, or one for all"))
+        for name, description in all_gain_fields().items()
+    },
+)
+
+
+class GoalRequest(BaseModel):
+    """A goal: steps or a sine from a few numbers (``kind``), or a goal script (``text``)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"kind": "steps", "amplitude_deg": 20.0, "hold_s": 4.0, "joints": [2, 3]},
+                {"kind": "sine", "amplitude_deg": 15.0, "period_s": 8.0, "joints": ["kl_elbow"]},
+                {"text": "step t=0s q=0,20,0,0 deg\nstep t=5s kl_elbow=40deg\nend t=10s"},
+            ]
+        },
+    )
+    kind: Literal["steps", "sine"] | None = Field(None, description="steps or sine (leave out with text)")
+    text: str | None = Field(None, description="a goal script in the text format of controllers.goals")
+    amplitude_deg: FiniteFloat = Field(20.0, description="step size or sine amplitude, deg")
+    hold_s: FiniteFloat = Field(4.0, description="steps: how long each goal is held, s")
+    period_s: FiniteFloat = Field(8.0, description="sine: period, s")
+    joints: list[int | str] | None = Field(
+        None, description="the joints that move: link numbers from 1 or joint names (default all)"
+    )
+    offset_deg: FiniteFloat | list[FiniteFloat] = Field(
+        0.0, description="the goal of every joint between steps / about which the sine swings, deg"
+    )
+    repeat: bool | None = Field(
+        None, description="start over at the end (default: true for steps and sine, false for text)"
+    )
+
+
+class GoalResponse(BaseModel):
+    kind: str = Field(description='"steps", "sine", "text", or "hold" (no script)')
+    running: bool = Field(description="whether a script drives the goal now")
+    t_start_s: float | None = Field(description="sim time at which the script started")
+    script_time_s: float | None = Field(description="time within the script now, s")
+    duration_s: float | None = Field(description="length of the script (one period when repeating), s")
+    repeat: bool
+    text: str | None = Field(description="the script in the text format")
+    q_goal_rad: list[float] = Field(description="the goal now, rad")
 
 
 def _floats(values: np.ndarray) -> list[float | None]:
@@ -142,6 +231,7 @@ def _read_web_file(name: str) -> bytes:
 
 
 _REFUSED = {422: {"model": ErrorResponse, "description": "refused; the simulation goes on unchanged"}}
+_CONFLICT = {409: {"model": ErrorResponse, "description": "a controller drives the plant; select open-loop first"}}
 
 
 def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
@@ -181,6 +271,10 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
     async def _on_value_error(_request: Request, err: ValueError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": str(err)})
 
+    @app.exception_handler(ControllerActiveError)
+    async def _on_controller_active(_request: Request, err: ControllerActiveError) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(err)})
+
     # -- the operator page -----------------------------------------------
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
@@ -212,6 +306,8 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
             overruns=snap.stats.overruns,
             t_s=snap.measurement.t_s,
             viser_url=viewer_url,
+            controller=runtime.controller,
+            control_rate_hz=_finite(snap.control.control_rate_hz),
         )
 
     @app.get("/api/state", response_model=StateResponse, tags=["status"])
@@ -229,6 +325,9 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
             u=_floats(snap.u),
             payload_kg=snap.payload_kg,
             faults=_fault_names(snap),
+            q_goal_rad=_floats(snap.q_goal_rad),
+            controller=runtime.controller,
+            step_time_us=snap.control.step_time_us,
         )
 
     @app.get("/api/plants", response_model=list[str], tags=["plant"])
@@ -254,10 +353,56 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         """Attach a payload of ``kg`` (0 detaches it), up to the plant's maximum."""
         return PayloadResponse(payload_kg=runtime.set_payload(body.kg))
 
-    @app.put("/api/command", response_model=CommandResponse, responses=_REFUSED, tags=["plant"])
+    @app.put("/api/command", response_model=CommandResponse, responses={**_REFUSED, **_CONFLICT}, tags=["plant"])
     def set_command(body: CommandRequest) -> CommandResponse:
-        """Hold the open-loop input ``u`` (one value per input, within its limits)."""
+        """Hold the open-loop input ``u`` (one value per input, within its limits); only in open loop."""
         return CommandResponse(u=[float(v) for v in runtime.set_command(body.u)])
+
+    # -- control --------------------------------------------------------------
+
+    @app.get("/api/controllers", response_model=list[str], tags=["control"])
+    def controllers() -> list[str]:
+        """The modes PUT /api/controller accepts."""
+        return list(runtime.controller_names)
+
+    @app.get("/api/controller", response_model=ControllerResponse, tags=["control"])
+    def current_controller() -> ControllerResponse:
+        """The control mode and how the controller keeps up (rate, step times, misses, failures)."""
+        return _controller_response(runtime)
+
+    @app.put("/api/controller", response_model=ControllerResponse, responses=_REFUSED, tags=["control"])
+    def set_controller(body: ControllerRequest) -> ControllerResponse:
+        """Select the control mode; the controller starts at the next tick from the input the plant holds."""
+        runtime.set_controller(body.name)
+        return _controller_response(runtime)
+
+    @app.get("/api/gains", response_model=dict[str, list[float]], tags=["control"])
+    def gains() -> dict[str, list[float]]:
+        """The MPC weights, one value per joint: alpha, beta, gamma (and p_target_kpa, pneumatic)."""
+        return weights_dict(runtime.weights)
+
+    @app.patch("/api/gains", response_model=dict[str, list[float]], responses=_REFUSED, tags=["control"])
+    def patch_gains(body: GainsPatch) -> dict[str, list[float]]:  # type: ignore[valid-type]
+        """Change some gains (the others are kept); the controller uses them from its next tick."""
+        patch = body.model_dump(exclude_unset=True)  # type: ignore[attr-defined]
+        return weights_dict(runtime.patch_weights(patch))
+
+    @app.get("/api/goal", response_model=GoalResponse, tags=["control"])
+    def goal() -> GoalResponse:
+        """The goal the controller follows: a running script or a held goal."""
+        return _goal_response(runtime, runtime.goal)
+
+    @app.put("/api/goal", response_model=GoalResponse, responses=_REFUSED, tags=["control"])
+    def start_goal(body: GoalRequest) -> GoalResponse:
+        """Start steps, a sine or a goal script now; its times count from now (sim time)."""
+        kind, script = _goal_script(runtime, body)
+        repeat = body.repeat if body.repeat is not None else kind != "text"
+        return _goal_response(runtime, runtime.start_goal(kind, script, repeat=repeat))
+
+    @app.delete("/api/goal", response_model=GoalResponse, tags=["control"])
+    def stop_goal() -> GoalResponse:
+        """Stop the goal script; the goal it has reached is held."""
+        return _goal_response(runtime, runtime.stop_goal())
 
     @app.post("/api/reset", response_model=StateResponse, tags=["plant"])
     def reset() -> StateResponse:
@@ -266,6 +411,56 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         return state()
 
     return app
+
+
+def _controller_response(runtime: Runtime) -> ControllerResponse:
+    stats = runtime.snapshot().control
+    return ControllerResponse(
+        name=runtime.controller,
+        active=stats.mode,
+        known=list(runtime.controller_names),
+        rate_hz=stats.rate_hz,
+        horizon=stats.horizon,
+        control_rate_hz=_finite(stats.control_rate_hz),
+        ticks=stats.ticks,
+        step_time_us=stats.step_time_us,
+        median_step_time_us=stats.median_step_time_us,
+        deadline_misses=stats.deadline_misses,
+        skipped_ticks=stats.skipped_ticks,
+        solver_failures=stats.solver_failures,
+        faults=stats.faults,
+        clamped_commands=stats.clamped_commands,
+        last_fault=stats.last_fault,
+    )
+
+
+def _goal_script(runtime: Runtime, body: GoalRequest) -> tuple[Literal["steps", "sine", "text"], GoalScript]:
+    """The script a goal request asks for, or a ValueError (GoalScriptError) saying what is wrong."""
+    if (body.kind is None) == (body.text is None):
+        raise ValueError('give either "kind" ("steps" or "sine") or "text" (a goal script), not both')
+    info = runtime.info
+    if body.text is not None:
+        return "text", parse_goal_text(body.text, info)
+    joints = tuple(range(info.n_joints)) if body.joints is None else resolve_joints(body.joints, info)
+    offset = body.offset_deg if isinstance(body.offset_deg, float) else list(body.offset_deg)
+    if body.kind == "steps":
+        return "steps", build_steps(info, body.amplitude_deg, body.hold_s, joints, offset)
+    return "sine", build_sine(info, body.amplitude_deg, body.period_s, joints, offset)
+
+
+def _goal_response(runtime: Runtime, goal: LiveGoal) -> GoalResponse:
+    t_s = runtime.sim_time_s()
+    script = goal.script
+    return GoalResponse(
+        kind=goal.kind,
+        running=goal.running(t_s),
+        t_start_s=None if script is None else goal.t_start_s,
+        script_time_s=None if script is None else goal.script_time_s(t_s),
+        duration_s=None if script is None else script.duration_s,
+        repeat=goal.repeat,
+        text=goal.text(),
+        q_goal_rad=[float(v) for v in goal.q_goal(t_s)],
+    )
 
 
 def _plant_response(runtime: Runtime) -> PlantResponse:

@@ -3,8 +3,8 @@
 Subcommands (each an ``add_<name>_parser`` function that registers its
 arguments and a handler)::
 
-    softarm serve [--plant grub|king-louie|baxter] [--host 127.0.0.1]
-                  [--port 8000] [--viser-port 8080] [-v]
+    softarm serve [--plant grub|king-louie|baxter] [--controller ct-mpc|open-loop|...]
+                  [--host 127.0.0.1] [--port 8000] [--viser-port 8080] [-v]
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
 
@@ -24,6 +24,8 @@ from collections.abc import Sequence
 __all__ = ["main", "build_parser"]
 
 PLANT_CHOICES = ("grub", "king-louie", "baxter")  # plant.PLANT_NAMES, without importing numpy yet
+# console.control.CONTROL_MODES, without importing numpy yet (a test checks they agree)
+CONTROLLER_CHOICES = ("open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator")
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -35,14 +37,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from console.serve import PortInUseError, ServeUrls, serve
 
     def on_ready(urls: ServeUrls) -> None:
-        print(f"softarm console: {args.plant}", flush=True)
+        print(f"softarm console: {args.plant}, controller {args.controller}", flush=True)
         print(f"  operator page: {urls.console_url}", flush=True)
         print(f"  3D view:       {urls.viser_url}", flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
         print("Press Ctrl-C to stop.", flush=True)
 
     try:
-        serve(args.plant, host=args.host, port=args.port, viser_port=args.viser_port, on_ready=on_ready)
+        serve(
+            args.plant, controller=args.controller, host=args.host, port=args.port,
+            viser_port=args.viser_port, on_ready=on_ready,
+        )
     except PortInUseError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 1
@@ -70,6 +75,10 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         "(docs at /docs) and the viser 3D view, until Ctrl-C.",
     )
     p.add_argument("--plant", choices=PLANT_CHOICES, default="king-louie", help="plant to start with")
+    p.add_argument(
+        "--controller", choices=CONTROLLER_CHOICES, default="ct-mpc",
+        help="control mode to start with; open-loop: the sliders set the inputs (default: %(default)s)",
+    )
     p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s)")
     p.add_argument(
         "--port", type=int, default=8000, help="REST API and operator page port (default: %(default)s)"

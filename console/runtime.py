@@ -1,16 +1,29 @@
-"""The real-time loop: a simulated plant stepped against the wall clock in its own thread.
+"""The real-time loop: a simulated plant stepped against the wall clock, in closed loop, in its own thread.
 
 :class:`Runtime` owns one :class:`~plant.simulator.SimulatedPlant` and advances it
 to wall-clock time, one physics step (``sim.dt_s``, 1 ms) at a time, holding the
-operator's open-loop command between writes. When the thread falls behind (GIL
-contention, a slow machine) it steps several times in one tick to catch up, but
-never more than ``max_catch_up_steps``: beyond that it drops the backlog (counted
-as an overrun) so the loop can never spiral.
+last command between writes. When the thread falls behind (GIL contention, a
+slow machine, a slow controller step) it steps several times in one iteration to
+catch up, but never more than ``max_catch_up_steps``: beyond that it drops the
+backlog (counted as an overrun) so the loop can never spiral.
 
-Threads: the loop thread is the only one that steps the simulator. Every other
-thread (FastAPI handlers, viser callbacks, the viewer) talks to the plant through
-the thread-safe methods below, which hold the simulator lock only for a write or a
-copy, never across a plant build.
+Closed loop (:mod:`console.control`): unless the mode is ``open-loop``, the loop
+also runs the controller at its control rate (300 Hz for the pneumatic arms,
+200 Hz for Baxter). Tick k is due at the last physics step at or before sim time
+``k / rate``; the loop stops stepping there, reads the measurement, evaluates the
+goal at the tick's time and steps the controller. The step takes wall time, and
+the plant does not wait for it: before the new command is written, physics
+catches up to the wall clock with the command still held, as the real valves
+would. A step longer than the control period is a deadline miss. A tick whose
+time has passed runs at once on the current measurement; when the loop is more
+than a period late the overdue ticks but the latest are skipped (and counted).
+Either way the physics stays in real time.
+
+Threads: the loop thread is the only one that steps the simulator and the
+controller. Every other thread (FastAPI handlers, viser callbacks, the viewer)
+talks to the plant through the thread-safe methods below, which hold the
+simulator lock only for a write or a copy, never across a plant build or a
+controller step.
 """
 
 from __future__ import annotations
@@ -20,14 +33,33 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from plant import PLANT_NAMES
+from controllers.gains import MPCWeights
+from controllers.goals import GoalScript
+from plant import PLANT_NAMES, load_model
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo
+from plant.model import ArmModel
 from plant.simulator import SimulatedPlant
+
+from console.control import (
+    CONTROL_MODES,
+    DEFAULT_MODE,
+    OPEN_LOOP,
+    ClosedLoop,
+    ControllerActiveError,
+    ControllerFactory,
+    ControlStats,
+    GainField,
+    build_controller,
+    gain_fields,
+    patch_weights,
+    validate_mode,
+)
+from console.goal import GoalKind, LiveGoal
 
 __all__ = [
     "LoopStats",
@@ -35,6 +67,7 @@ __all__ = [
     "History",
     "Runtime",
     "PlantFactory",
+    "ModelFactory",
     "validate_command",
     "validate_payload_kg",
 ]
@@ -43,6 +76,8 @@ logger = logging.getLogger(__name__)
 
 PlantFactory = Callable[[str], SimulatedPlant]
 """Builds a simulated plant by name; raises ValueError (UnknownPlantError) for a bad one."""
+ModelFactory = Callable[[str], ArmModel]
+"""Builds the controllers' nominal model of a plant by name (default :func:`plant.load_model`)."""
 
 # Absolute slack on input limits, so a value that went through deg <-> rad or a
 # slider's float step is not refused for one ulp past its limit.
@@ -87,6 +122,8 @@ class Snapshot:
         faults: measurement faults of the last tick together with the faults of
             the last written command.
         stats: loop statistics.
+        q_goal_rad: the goal at ``measurement.t_s``, shape (n_joints,).
+        control: the controller's statistics (mode, rate, step times, misses).
     """
 
     plant: str
@@ -97,42 +134,55 @@ class Snapshot:
     payload_kg: float
     faults: Fault
     stats: LoopStats
+    q_goal_rad: np.ndarray
+    control: ControlStats
 
 
 @dataclass(frozen=True)
 class History:
-    """Recent joint angles for plots, oldest first.
+    """Recent joint angles, goals and controller step times for plots, oldest first.
 
     Attributes:
         t_s: sample times (sim time), shape (m,).
         q_rad: joint angles, shape (m, n_joints).
+        q_goal_rad: goals, shape (m, n_joints).
+        step_time_us: the longest controller step since the previous sample,
+            us (0 in open loop), shape (m,).
     """
 
     t_s: np.ndarray
     q_rad: np.ndarray
+    q_goal_rad: np.ndarray
+    step_time_us: np.ndarray
 
 
 class _Ring:
-    """A fixed-size ring buffer of (t, q) rows; not thread-safe on its own."""
+    """A fixed-size ring buffer of (t, q, q_goal, step time) rows; not thread-safe on its own."""
 
     def __init__(self, capacity: int, n_joints: int) -> None:
         self._t_s = np.zeros(capacity)
         self._q_rad = np.zeros((capacity, n_joints))
+        self._q_goal_rad = np.zeros((capacity, n_joints))
+        self._step_time_us = np.zeros(capacity)
         self._next = 0
         self._count = 0
 
-    def append(self, t_s: float, q_rad: np.ndarray) -> None:
-        self._t_s[self._next] = t_s
-        self._q_rad[self._next] = q_rad
-        self._next = (self._next + 1) % len(self._t_s)
+    def append(self, t_s: float, q_rad: np.ndarray, q_goal_rad: np.ndarray, step_time_us: float) -> None:
+        i = self._next
+        self._t_s[i] = t_s
+        self._q_rad[i] = q_rad
+        self._q_goal_rad[i] = q_goal_rad
+        self._step_time_us[i] = step_time_us
+        self._next = (i + 1) % len(self._t_s)
         self._count = min(self._count + 1, len(self._t_s))
 
     def ordered(self) -> History:
         capacity = len(self._t_s)
         if self._count < capacity:
-            return History(self._t_s[: self._count].copy(), self._q_rad[: self._count].copy())
-        order = np.r_[self._next : capacity, 0 : self._next]
-        return History(self._t_s[order], self._q_rad[order])
+            order = np.arange(self._count)
+        else:
+            order = np.r_[self._next : capacity, 0 : self._next]
+        return History(self._t_s[order], self._q_rad[order], self._q_goal_rad[order], self._step_time_us[order])
 
 
 def _default_factory(seed: int) -> PlantFactory:
@@ -193,19 +243,28 @@ def validate_payload_kg(kg: object, info: PlantInfo) -> float:
 
 
 class Runtime:
-    """A simulated plant running in real time in its own thread.
+    """A simulated plant running in real time in its own thread, in open or closed loop.
 
     Args:
         plant: name of the initial plant ("grub", "king-louie", "baxter").
+        controller: the initial mode, one of :data:`console.control.CONTROL_MODES`
+            ("open-loop", "ct-mpc" (default), "fs-mpc", "ts-mpc", "integrator").
         seed: seed for every plant this runtime builds.
-        tick_s: period of the loop thread; each tick steps the simulator up to
-            wall-clock time (usually one ``sim.dt_s`` step).
-        max_catch_up_steps: most physics steps in one tick; a larger backlog is
-            dropped and counted in ``LoopStats.overruns``.
-        history_s: length of the (t, q) history kept for plots.
+        tick_s: period of the loop thread; each iteration steps the simulator up
+            to wall-clock time (usually one ``sim.dt_s`` step).
+        max_catch_up_steps: most physics steps in one iteration; a larger backlog
+            is dropped and counted in ``LoopStats.overruns``.
+        history_s: length of the history kept for plots.
         history_rate_hz: sample rate of that history (sim time).
         plant_factory: builds a plant by name (tests may pass their own); the
             default is ``SimulatedPlant.create(name, seed=seed)``.
+        model_factory: builds the controllers' nominal model by name, a separate
+            instance from the simulator's true model (default :func:`plant.load_model`).
+        controller_factory: builds a controller (default
+            :func:`console.control.build_controller`; tests inject fakes here).
+        warm_up: step a throwaway controller of every mode once now, so that
+            compiled kernels load before real time starts (see
+            :meth:`console.control.ClosedLoop.warm_up`).
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`.
     """
@@ -214,12 +273,16 @@ class Runtime:
         self,
         plant: str = "king-louie",
         *,
+        controller: str = DEFAULT_MODE,
         seed: int = 0,
         tick_s: float = 0.001,
         max_catch_up_steps: int = 100,
         history_s: float = 12.0,
         history_rate_hz: float = 100.0,
         plant_factory: PlantFactory | None = None,
+        model_factory: ModelFactory | None = None,
+        controller_factory: ControllerFactory | None = None,
+        warm_up: bool = True,
     ) -> None:
         if tick_s <= 0.0 or not math.isfinite(tick_s):
             raise ValueError(f"tick_s must be a positive number of seconds, got {tick_s}")
@@ -227,20 +290,28 @@ class Runtime:
             raise ValueError(f"max_catch_up_steps must be >= 1, got {max_catch_up_steps}")
         if not (history_s > 0.0 and history_rate_hz > 0.0):
             raise ValueError(f"history_s and history_rate_hz must be positive, got {history_s}, {history_rate_hz}")
+        validate_mode(controller)
         self._factory = plant_factory or _default_factory(seed)
+        self._model_factory = model_factory or load_model
+        self._controller_factory = controller_factory or build_controller
         self._tick_s = float(tick_s)
         self._max_catch_up_steps = int(max_catch_up_steps)
         self._history_capacity = max(2, int(round(history_s * history_rate_hz)))
         self._history_period_s = 1.0 / history_rate_hz
 
-        # Guards the simulator and everything the loop changes while stepping.
+        # Guards the simulator, the closed loop's identity and everything the loop
+        # changes while stepping.
         self._sim_lock = threading.Lock()
         # Guards what the loop publishes (latest measurement, history, stats).
         self._pub_lock = threading.Lock()
-        # Serializes plant switches (a build can take a second; the loop keeps going).
+        # Serializes plant switches, resets and control requests (a build can take
+        # a second; the loop keeps going meanwhile).
         self._switch_lock = threading.Lock()
 
         self._sim = self._factory(plant)
+        self._loop = self._new_loop(self._sim, controller)
+        if warm_up:
+            self._loop.warm_up()
         self._plant_serial = 0
         self._write_faults = Fault.NONE
         self._anchor_wall_s = 0.0
@@ -250,14 +321,8 @@ class Runtime:
         self._rate_samples: collections.deque[tuple[float, int]] = collections.deque()
         self._loop_rate_hz = 0.0
 
-        self._info = self._sim.info
-        self._dt_s = float(self._sim.dt_s)
-        self._latest = self._sim.read()
-        self._u = self._sim.u
-        self._payload_kg = float(self._sim.payload_kg)
-        self._history = _Ring(self._history_capacity, self._info.n_joints)
-        self._next_history_t_s = self._latest.t_s
-        self._record_history(self._latest)
+        with self._pub_lock:
+            self._reset_published_locked()
 
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
@@ -273,7 +338,9 @@ class Runtime:
             self._reanchor()
         self._thread = threading.Thread(target=self._run, name="softarm-runtime", daemon=True)
         self._thread.start()
-        logger.info("runtime started: %s at %.0f Hz physics", self.plant, 1.0 / self._sim.dt_s)
+        logger.info(
+            "runtime started: %s at %.0f Hz physics, controller %s", self.plant, 1.0 / self._sim.dt_s, self.controller
+        )
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the loop thread and wait for it (idempotent)."""
@@ -332,7 +399,7 @@ class Runtime:
             return np.asarray(self._sim.rest_input(), dtype=float).copy()
 
     def snapshot(self) -> Snapshot:
-        """The latest measurement, command, payload and loop statistics."""
+        """The latest measurement, command, goal, payload and loop and controller statistics."""
         with self._pub_lock:
             info = self._info
             return Snapshot(
@@ -350,12 +417,50 @@ class Runtime:
                     steps=self._total_steps,
                     running=self.running,
                 ),
+                q_goal_rad=self._q_goal_rad.copy(),
+                control=self._published_loop.stats(),
             )
 
     def history(self) -> History:
-        """Joint angles over the last ``history_s`` of sim time, oldest first."""
+        """Joint angles, goals and step times over the last ``history_s`` of sim time, oldest first."""
         with self._pub_lock:
             return self._history.ordered()
+
+    # ------------------------------------------------------------------ control queries
+
+    @property
+    def controller_names(self) -> tuple[str, ...]:
+        """The modes :meth:`set_controller` accepts."""
+        return CONTROL_MODES
+
+    @property
+    def controller(self) -> str:
+        """The mode asked for last ("open-loop" or a controller name)."""
+        return self._loop.mode
+
+    @property
+    def weights(self) -> MPCWeights:
+        """The MPC weights asked for last (one value per joint and gain)."""
+        return self._loop.weights
+
+    @property
+    def active_weights(self) -> MPCWeights:
+        """The weights the running controller uses now (they follow :attr:`weights` within a tick)."""
+        return self._loop.active_weights
+
+    def gain_fields(self) -> tuple[GainField, ...]:
+        """The gains of the current plant's weights schema, with their slider ranges."""
+        return gain_fields(self._loop.weights_class)
+
+    @property
+    def goal(self) -> LiveGoal:
+        """The goal asked for last (a running script or a held goal)."""
+        return self._loop.goal
+
+    def sim_time_s(self) -> float:
+        """Sim time of the latest measurement, s."""
+        with self._pub_lock:
+            return float(self._latest.t_s)
 
     # ------------------------------------------------------------------ commands
 
@@ -363,11 +468,17 @@ class Runtime:
         """Hold the open-loop input ``u`` from now on; returns the input the plant holds.
 
         Raises:
+            ControllerActiveError: a controller drives the plant (select "open-loop" first).
             ValueError: wrong length, NaN/inf, or outside ``info.u_min .. info.u_max``;
                 the message names the element and the limit. The plant keeps its
                 previous input.
         """
         with self._sim_lock:
+            if self._loop.closed:
+                raise ControllerActiveError(
+                    f"the controller {self._loop.mode} drives {self._sim.info.name}; "
+                    f"select {OPEN_LOOP!r} to command the inputs directly"
+                )
             arr = validate_command(u, self._sim.info)
             status = self._sim.write(Command(arr))
             if not status.ok:
@@ -393,12 +504,73 @@ class Runtime:
         logger.info("payload on %s: %.3f kg", self.plant, payload)
         return payload
 
+    def set_controller(self, name: str) -> str:
+        """Select mode ``name`` ("open-loop" or a controller); returns it.
+
+        The controller is built here (for the plant's nominal model, with the
+        current weights) and swapped in by the loop within a tick, reset to the
+        input the plant holds. Leaving closed loop holds the last command.
+
+        Raises:
+            UnknownControllerError (a ValueError): the message lists the known modes.
+        """
+        with self._switch_lock:
+            self._loop.request_mode(name)
+        logger.info("controller %s requested on %s", name, self.plant)
+        return name
+
+    def set_weights(self, weights: MPCWeights) -> MPCWeights:
+        """Use ``weights`` (the plant's schema, one value per joint) from the next control tick on.
+
+        Raises:
+            TypeError: another plant's schema. ValueError: the wrong number of joints.
+        """
+        with self._switch_lock:
+            self._loop.request_weights(weights)
+        return weights
+
+    def patch_weights(self, patch: Mapping[str, object]) -> MPCWeights:
+        """Replace the gains in ``patch`` (name -> one value per joint), keep the others; returns all.
+
+        Raises:
+            ValueError: an unknown gain, the wrong number of values, NaN/inf or a
+                negative value; the message names the gain and the joint. Nothing
+                changes then.
+        """
+        with self._switch_lock:
+            loop = self._loop
+            weights = patch_weights(loop.weights, patch, loop.info.joint_names)
+            loop.request_weights(weights)
+        return weights
+
+    def start_goal(self, kind: GoalKind, script: GoalScript, *, repeat: bool) -> LiveGoal:
+        """Follow ``script`` from now (sim time) on; returns the goal as it will run.
+
+        ``repeat``: start over after ``script.duration_s`` (else hold its last goal).
+
+        Raises:
+            ValueError: a script for another number of joints.
+        """
+        with self._switch_lock:
+            goal = LiveGoal.start(kind, script, self.sim_time_s(), repeat)
+            self._loop.request_goal(goal)
+        logger.info("goal %s started on %s at t = %.3f s", kind, self.plant, goal.t_start_s)
+        return goal
+
+    def stop_goal(self) -> LiveGoal:
+        """Stop the goal script: hold the goal it has reached now. Returns the held goal."""
+        with self._switch_lock:
+            goal = self._loop.goal.stopped(self.sim_time_s())
+            self._loop.request_goal(goal)
+        return goal
+
     def switch_plant(self, name: str) -> PlantInfo:
         """Replace the running plant by a freshly built one; returns its info.
 
-        The new plant is built while the old one keeps running, then swapped in
+        The new plant, its nominal model and its controller (same mode, default
+        weights) are built while the old one keeps running, then swapped in
         between two ticks. The simulation restarts at the new plant's t = 0 with
-        its initial input and no payload.
+        its initial input, no payload and the goal held at zero.
 
         Raises:
             ValueError: an unknown name (the message lists the valid ones); the
@@ -406,8 +578,10 @@ class Runtime:
         """
         with self._switch_lock:
             new_sim = self._factory(name)  # raises UnknownPlantError (a ValueError)
+            new_loop = self._new_loop(new_sim, self._loop.mode)
             with self._sim_lock:
                 self._sim = new_sim
+                self._loop = new_loop
                 self._reanchor()
                 with self._pub_lock:
                     self._plant_serial += 1
@@ -417,9 +591,13 @@ class Runtime:
         return new_sim.info
 
     def reset(self) -> None:
-        """Put the plant back in its initial state (t = 0, rest pose, initial input)."""
-        with self._sim_lock:
+        """Put the plant back in its initial state (t = 0, rest pose, initial input).
+
+        The controller starts over (same mode and weights) and the goal is held at zero.
+        """
+        with self._switch_lock, self._sim_lock:
             self._sim.reset()
+            self._loop = self._loop.restarted(self._sim.rest_input())
             self._reanchor()
             with self._pub_lock:
                 self._write_faults = Fault.NONE
@@ -428,27 +606,49 @@ class Runtime:
 
     # ------------------------------------------------------------------ the loop
 
+    def _new_loop(self, sim: SimulatedPlant, mode: str) -> ClosedLoop:
+        """The closed loop of ``sim``, on a nominal model of its own (default weights)."""
+        return ClosedLoop(
+            sim.info,
+            self._model_factory(sim.info.name),
+            mode,
+            rest_input=np.asarray(sim.rest_input(), dtype=float),
+            factory=self._controller_factory,
+        )
+
     def _reset_published_locked(self) -> None:
-        """Republish everything after a swap or reset (both locks held)."""
+        """Republish everything after a build, swap or reset (pub lock held; sim lock or no thread)."""
         self._info = self._sim.info
         self._dt_s = float(self._sim.dt_s)
         self._latest = self._sim.read()
         self._u = self._sim.u
         self._payload_kg = float(self._sim.payload_kg)
+        self._published_loop = self._loop
+        self._q_goal_rad = self._loop.q_goal(self._latest.t_s).copy()
         self._history = _Ring(self._history_capacity, self._sim.info.n_joints)
         self._next_history_t_s = self._latest.t_s
-        self._record_history(self._latest)
+        self._record_history(self._latest, self._q_goal_rad, 0.0)
 
     def _reanchor(self) -> None:
         """Tie sim time to wall time from now on (sim lock held)."""
         self._anchor_wall_s = time.perf_counter()
         self._steps_since_anchor = 0
 
-    def _record_history(self, m: Measurement) -> None:
-        """Append ``m`` to the history when its sample is due (pub lock held)."""
+    def _record_history(self, m: Measurement, q_goal_rad: np.ndarray, step_time_us: float) -> None:
+        """Append a sample when one is due (pub lock held)."""
         if m.t_s + 1e-12 >= self._next_history_t_s:
-            self._history.append(m.t_s, m.q_rad)
+            self._history.append(m.t_s, m.q_rad, q_goal_rad, step_time_us)
             self._next_history_t_s = m.t_s + self._history_period_s
+
+    def _publish(self, m: Measurement, loop: ClosedLoop) -> None:
+        """Publish ``m`` and the goal at its time (loop thread, sim lock held)."""
+        q_goal = loop.q_goal(m.t_s)
+        due = m.t_s + 1e-12 >= self._next_history_t_s
+        peak_us = loop.take_peak_step_time_us() if due else 0.0
+        with self._pub_lock:
+            self._latest = m
+            self._q_goal_rad = q_goal
+            self._record_history(m, q_goal, peak_us)
 
     def _update_rate(self, now_s: float) -> None:
         """Steps per wall second over the last second, sampled every 50 ms."""
@@ -464,29 +664,49 @@ class Runtime:
             with self._pub_lock:
                 self._loop_rate_hz = rate
 
+    def _due_steps(self, now_s: float, dt_s: float) -> int:
+        """Physics steps owed to the wall clock at ``now_s``, at most ``max_catch_up_steps`` (sim lock held)."""
+        due = int((now_s - self._anchor_wall_s) / dt_s) - self._steps_since_anchor
+        if due > self._max_catch_up_steps:
+            # Too far behind: drop the backlog instead of spiralling.
+            self._overruns += 1
+            self._anchor_wall_s += (due - self._max_catch_up_steps) * dt_s
+            due = self._max_catch_up_steps
+        return max(due, 0)
+
+    def _step_physics(self, sim: SimulatedPlant, n: int) -> None:
+        """``n`` physics steps with the held command (sim lock held)."""
+        for _ in range(n):
+            sim.step()
+        self._steps_since_anchor += n
+        self._total_steps += n
+
+    @staticmethod
+    def _step_index(sim: SimulatedPlant) -> int:
+        return int(round(sim.t_s / sim.dt_s))
+
     def _run(self) -> None:
         next_tick_s = time.perf_counter()
         self._rate_samples.clear()
         while not self._stop_event.is_set():
             now_s = time.perf_counter()
+            job: tuple[SimulatedPlant, ClosedLoop, Measurement, float, np.ndarray] | None = None
             with self._sim_lock:
-                sim = self._sim
+                sim, loop = self._sim, self._loop
                 dt_s = sim.dt_s
-                due = int((now_s - self._anchor_wall_s) / dt_s) - self._steps_since_anchor
-                if due > self._max_catch_up_steps:
-                    # Too far behind: drop the backlog instead of spiralling.
-                    self._overruns += 1
-                    self._anchor_wall_s += (due - self._max_catch_up_steps) * dt_s
-                    due = self._max_catch_up_steps
-                for _ in range(max(due, 0)):
-                    sim.step()
-                if due > 0:
-                    self._steps_since_anchor += due
-                    self._total_steps += due
+                loop.apply_requests(sim.t_s, sim.u)
+                due = self._due_steps(now_s, dt_s)
+                to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
+                tick_now = to_tick is not None and to_tick <= due
+                n = min(due, max(to_tick, 0)) if to_tick is not None else due
+                self._step_physics(sim, n)
+                if n > 0 or tick_now:
                     m = sim.read()
-                    with self._pub_lock:
-                        self._latest = m
-                        self._record_history(m)
+                    self._publish(m, loop)
+                    if tick_now:
+                        job = (sim, loop, m, loop.tick_time_s, sim.u)
+            if job is not None:
+                self._control_tick(*job)
             self._update_rate(now_s)
 
             next_tick_s += self._tick_s
@@ -496,3 +716,22 @@ class Runtime:
             # Always idle a little, even when late: Python's locks are not fair, and
             # a loop that re-took the simulator lock at once would starve callers.
             self._stop_event.wait(max(slack_s, _MIN_IDLE_S))
+
+    def _control_tick(
+        self, sim: SimulatedPlant, loop: ClosedLoop, m: Measurement, t_tick_s: float, u_held: np.ndarray
+    ) -> None:
+        """One control tick: step the controller (no lock held), then write its command."""
+        u = loop.run_tick(m, t_tick_s, u_held)  # never raises; finite and within the limits
+        with self._sim_lock:
+            if self._sim is not sim or self._loop is not loop:
+                return  # switched or reset during the step: the command is for a plant that is gone
+            # The plant went on during the step, with the command it held.
+            due = self._due_steps(time.perf_counter(), sim.dt_s)
+            self._step_physics(sim, due)
+            status = sim.write(Command(u))
+            loop.schedule_next(self._step_index(sim), sim.dt_s)
+            with self._pub_lock:
+                self._u = np.asarray(status.applied, dtype=float).copy()
+                self._write_faults = status.faults
+            if due > 0:
+                self._publish(sim.read(), loop)

@@ -22,6 +22,7 @@ from types import FrameType
 import uvicorn
 
 from console.app import create_app
+from console.control import DEFAULT_MODE
 from console.runtime import Runtime
 from console.viewer import Viewer
 
@@ -76,6 +77,7 @@ def _url(host: str, port: int, path: str = "") -> str:
 def serve(
     plant: str = "king-louie",
     *,
+    controller: str = DEFAULT_MODE,
     host: str = "127.0.0.1",
     port: int = 8000,
     viser_port: int = 8080,
@@ -86,6 +88,8 @@ def serve(
 
     Args:
         plant: the plant to start with.
+        controller: the control mode to start with ("ct-mpc" by default, or
+            "open-loop", "fs-mpc", "ts-mpc", "integrator").
         host: interface both servers listen on.
         port: REST API and operator page port (fails if taken; 0 picks one).
         viser_port: first port viser tries (it moves up to the next free one).
@@ -94,7 +98,7 @@ def serve(
 
     Raises:
         PortInUseError: ``port`` is taken.
-        ValueError: an unknown plant.
+        ValueError: an unknown plant or controller.
     """
     stop = stop_event or threading.Event()
     sock = bind_socket(host, port)
@@ -114,7 +118,7 @@ def serve(
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous_handlers[sig] = signal.signal(sig, on_signal)
-        runtime = Runtime(plant)
+        runtime = Runtime(plant, controller=controller)
         runtime.start()
         viewer = Viewer(runtime, host=host, port=viser_port)
         viewer.start()

@@ -1,9 +1,21 @@
 """The viser 3D view and operator GUI of a :class:`~console.runtime.Runtime`.
 
 :class:`Viewer` shows the running plant's URDF (via ``viser.extras.ViserUrdf``)
-and, in ``add_folder`` blocks, a plant dropdown, one slider per input (chamber
-pressure in kPa for the pneumatic arms, q_des in degrees for Baxter), payload
-buttons, a live plot of the joint angles and a status line.
+and, in ``add_folder`` blocks:
+
+- "Plant": a plant dropdown, the loop status and a reset button;
+- "Controller": the control mode (open-loop, ct-mpc, fs-mpc, ts-mpc,
+  integrator) and its status (rate achieved, last and median step time,
+  deadline misses, solver failures, faults);
+- "Goal": steps or a sine (amplitude, hold time or period, which joints) with
+  Start and Stop;
+- "Gains": one folder per joint with a slider per MPC weight; the gains, their
+  descriptions and slider ranges come from the pydantic schema
+  (:mod:`controllers.gains`, ``json_schema_extra``);
+- "Command": one slider per input (chamber pressure in kPa for the pneumatic
+  arms, q_des in degrees for Baxter), live only in open loop (in closed loop
+  they show the controller's command), and payload buttons;
+- "Plots": q and q_goal per joint (deg) and the controller's step time (us).
 
 It never touches physics: it reads :meth:`Runtime.snapshot` and
 :meth:`Runtime.history` from its own thread, moving the 3D model at most at
@@ -22,6 +34,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +47,9 @@ from viser.extras import ViserUrdf
 import plant
 from plant.interface import InputKind, PlantInfo
 
-from console.runtime import Runtime, Snapshot
+from console.control import OPEN_LOOP, ControllerActiveError, ControlStats, GainField
+from console.goal import LiveGoal, build_sine, build_steps
+from console.runtime import History, Runtime, Snapshot
 
 __all__ = ["Viewer", "load_urdf", "payload_to_attach_kg"]
 
@@ -53,6 +68,11 @@ _CAMERA_DIRECTIONS = {
 # A slider the operator moved less than this long ago is not pulled back to the
 # runtime's command (the callback may not have reached the runtime yet).
 _USER_GRACE_S = 0.5
+_GOAL_DASH = (6.0, 4.0)
+# Goal folder defaults and ranges.
+_GOAL_AMPLITUDE_DEG = (-90.0, 90.0, 1.0, 20.0)  # min, max, step, initial
+_GOAL_HOLD_S = (0.5, 20.0, 0.5, 4.0)
+_GOAL_PERIOD_S = (1.0, 30.0, 0.5, 8.0)
 
 
 def load_urdf(urdf_path: Path) -> yourdfpy.URDF:
@@ -120,6 +140,18 @@ def _input_sort_key(info: PlantInfo, index: int) -> tuple[int, int]:
 
 
 @dataclass
+class _GoalWidgets:
+    """The "Goal" folder's inputs."""
+
+    kind: viser.GuiDropdownHandle[str]
+    amplitude_deg: viser.GuiSliderHandle
+    hold_s: viser.GuiSliderHandle
+    period_s: viser.GuiSliderHandle
+    joints: list[viser.GuiCheckboxHandle]
+    status: viser.GuiMarkdownHandle
+
+
+@dataclass
 class _PlantView:
     """Everything the viewer shows for one plant; rebuilt on a plant switch."""
 
@@ -129,14 +161,74 @@ class _PlantView:
     urdf: ViserUrdf
     cfg_index: np.ndarray  # where info.joint_names[i] sits in the URDF's actuated joints
     n_cfg: int
-    folder: viser.GuiFolderHandle
+    folders: list[viser.GuiFolderHandle] = field(default_factory=list)
     sliders: list[viser.GuiSliderHandle] = field(default_factory=list)
+    gain_sliders: dict[tuple[str, int], viser.GuiSliderHandle] = field(default_factory=dict)
+    goal: _GoalWidgets | None = None
     plot: viser.GuiUplotHandle | None = None
+    step_plot: viser.GuiUplotHandle | None = None
     last_q_rad: np.ndarray | None = None
+    last_goal_status: str = ""
+
+
+def _controller_status(stats: ControlStats) -> str:
+    """The "Controller" folder's status text."""
+    if stats.mode == OPEN_LOOP:
+        return "**open-loop** · the Command sliders drive the plant"
+
+    def us(value: float | None) -> str:
+        return "–" if value is None else f"{value:.0f} us"
+
+    text = (
+        f"**{stats.mode}** · {stats.control_rate_hz:.0f} of {stats.rate_hz:.0f} Hz · T_c = {stats.horizon}  \n"
+        f"step {us(stats.step_time_us)} last · {us(stats.median_step_time_us)} median  \n"
+        f"deadline misses {stats.deadline_misses} · skipped ticks {stats.skipped_ticks}  \n"
+        f"solver failures {stats.solver_failures} · faults {stats.faults} · clamped {stats.clamped_commands}"
+    )
+    if stats.last_fault:
+        text += f"  \nlast fault: `{stats.last_fault[:160]}`"
+    return text
+
+
+def _goal_status(goal: LiveGoal, t_s: float) -> str:
+    """The "Goal" folder's status text."""
+    q_deg = ", ".join(f"{v:.0f}" for v in np.rad2deg(goal.q_goal(t_s)))
+    if goal.running(t_s):
+        return f"running **{goal.kind}** · t = {goal.script_time_s(t_s):.1f} s  \nq_goal = [{q_deg}] deg"
+    return f"holding q_goal = [{q_deg}] deg"
+
+
+def _on_step(value: float, lo: float, hi: float, step: float) -> float:
+    """``value`` rounded to a multiple of ``step`` and clipped to ``lo .. hi`` (what a slider can show)."""
+    return float(np.clip(round(value / step) * step, lo, hi))
+
+
+class _UserTouches:
+    """When the operator last moved each input (the viewer's own updates do not count).
+
+    An input moved less than ``_USER_GRACE_S`` ago is not pulled back to the
+    runtime's value: the operator's callback may not have reached the runtime yet.
+    """
+
+    def __init__(self) -> None:
+        self._last_s: dict[int, float] = {}
+
+    def touch(self, handle: object) -> None:
+        self._last_s[id(handle)] = time.monotonic()
+
+    def recent(self, handle: object) -> bool:
+        return time.monotonic() - self._last_s.get(id(handle), -math.inf) < _USER_GRACE_S
+
+    def sync_slider(self, slider: viser.GuiSliderHandle, target: float) -> None:
+        """Move ``slider`` to ``target`` unless it is there or the operator just moved it."""
+        target = _on_step(target, slider.min, slider.max, slider.step)
+        if abs(slider.value - target) <= 0.5 * slider.step or self.recent(slider):
+            return
+        slider.value = target
 
 
 class Viewer:
-    """viser server showing a runtime's plant in 3D, with sliders and a live plot.
+    """viser server showing a runtime's plant in 3D, with its controls and live plots.
 
     Args:
         runtime: the runtime to show and command.
@@ -164,9 +256,13 @@ class Viewer:
         self._server: viser.ViserServer | None = None
         self._view: _PlantView | None = None
         self._plant_dropdown: viser.GuiDropdownHandle[str] | None = None
+        self._controller_dropdown: viser.GuiDropdownHandle[str] | None = None
         self._status: viser.GuiMarkdownHandle | None = None
+        self._controller_status: viser.GuiMarkdownHandle | None = None
         self._urdf_cache: dict[Path, yourdfpy.URDF] = {}  # Baxter's meshes take seconds to load
         self._command_lock = threading.Lock()  # slider callbacks' read-modify-write of u
+        self._gains_lock = threading.Lock()  # gain slider callbacks' read-modify-write of the weights
+        self._touches = _UserTouches()
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -214,13 +310,21 @@ class Viewer:
     # ------------------------------------------------------------------ GUI
 
     def _build_static_gui(self, server: viser.ViserServer) -> None:
-        """The parts of the GUI that survive a plant switch."""
+        """The parts of the GUI that survive a plant switch: plant and controller."""
         with server.gui.add_folder("Plant", order=0):
             self._plant_dropdown = server.gui.add_dropdown(
                 "Plant", self._runtime.plant_names, initial_value=self._runtime.plant
             )
             self._status = server.gui.add_markdown("starting...")
             reset = server.gui.add_button("Reset plant", icon=viser.Icon.REFRESH)
+        with server.gui.add_folder("Controller", order=1):
+            self._controller_dropdown = server.gui.add_dropdown(
+                "Controller",
+                self._runtime.controller_names,
+                initial_value=self._runtime.controller,
+                hint="open-loop: the Command sliders; otherwise the controller follows the Goal",
+            )
+            self._controller_status = server.gui.add_markdown("starting...")
 
         @self._plant_dropdown.on_update
         def _(event: viser.GuiEvent) -> None:
@@ -234,12 +338,25 @@ class Viewer:
             except ValueError as err:
                 self._notify(event, "Plant not switched", str(err))
 
+        @self._controller_dropdown.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if event.client is None:  # following the runtime
+                return
+            self._touches.touch(event.target)
+            name = event.target.value
+            if name == self._runtime.controller:
+                return
+            try:
+                self._runtime.set_controller(name)
+            except ValueError as err:
+                self._notify(event, "Controller not switched", str(err))
+
         @reset.on_click
         def _(_event: viser.GuiEvent) -> None:
             self._runtime.reset()
 
     def _build_plant_view(self, snap: Snapshot) -> None:
-        """Load the URDF and build the sliders, payload buttons and plot of one plant."""
+        """Load the URDF and build the goal, gains, command and plot folders of one plant."""
         server = self._server
         assert server is not None
         info = snap.info
@@ -258,22 +375,20 @@ class Viewer:
         cfg_index = np.array([actuated.index(n) if n in actuated else -1 for n in info.joint_names])
         self._aim_camera(server, urdf_model, info.name)
 
-        folder = server.gui.add_folder(f"Command: {info.name}", order=1)
         view = _PlantView(
-            serial=snap.plant_serial,
-            info=info,
-            root=root,
-            urdf=urdf,
-            cfg_index=cfg_index,
-            n_cfg=len(actuated),
-            folder=folder,
+            serial=snap.plant_serial, info=info, root=root, urdf=urdf, cfg_index=cfg_index, n_cfg=len(actuated)
         )
-        with folder:
+        with self._folder(view, "Goal", 2):
+            view.goal = self._add_goal_inputs(view)
+        with self._folder(view, "Gains", 3):
+            view.gain_sliders = self._add_gain_sliders(view)
+        with self._folder(view, f"Command: {info.name}", 4):
             view.sliders = self._add_input_sliders(snap)
             attach_kg = payload_to_attach_kg(info)
             attach = server.gui.add_button(_payload_label(attach_kg), icon=viser.Icon.WEIGHT)
             detach = server.gui.add_button("Detach payload")
-            view.plot = self._add_plot(snap)
+        with self._folder(view, "Plots", 5):
+            view.plot, view.step_plot = self._add_plots(snap)
 
         @attach.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -287,12 +402,123 @@ class Viewer:
         self._update_scene(snap, force=True)
         logger.info("viewer shows %s (%.2f s to load)", info.name, time.perf_counter() - t0)
 
+    def _folder(self, view: _PlantView, label: str, order: float, *, expand: bool = True) -> viser.GuiFolderHandle:
+        """A folder of the plant view (removed with it on a plant switch)."""
+        assert self._server is not None
+        folder = self._server.gui.add_folder(label, order=order, expand_by_default=expand)
+        view.folders.append(folder)
+        return folder
+
+    # -- goal ------------------------------------------------------------------
+
+    def _add_goal_inputs(self, view: _PlantView) -> _GoalWidgets:
+        """Kind, amplitude, hold or period, joint checkboxes, Start/Stop and the goal's status."""
+        server = self._server
+        assert server is not None
+        info = view.info
+        kind = server.gui.add_dropdown("Kind", ("steps", "sine"), initial_value="steps")
+        lo, hi, step, initial = _GOAL_AMPLITUDE_DEG
+        amplitude = server.gui.add_slider(
+            "Amplitude (deg)", min=lo, max=hi, step=step, initial_value=initial,
+            hint="step size or sine amplitude; negative moves the other way",
+        )
+        lo, hi, step, initial = _GOAL_HOLD_S
+        hold = server.gui.add_slider("Hold (s)", min=lo, max=hi, step=step, initial_value=initial,
+                                     hint="steps: each goal is held this long, then the next")
+        lo, hi, step, initial = _GOAL_PERIOD_S
+        period = server.gui.add_slider("Period (s)", min=lo, max=hi, step=step, initial_value=initial,
+                                       hint="sine: period", visible=False)
+        joints = [
+            server.gui.add_checkbox(f"J{j + 1} {name}", initial_value=True, hint=f"move {name}")
+            for j, name in enumerate(info.joint_names)
+        ]
+        start = server.gui.add_button("Start", icon=viser.Icon.PLAYER_PLAY)
+        stop = server.gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP)
+        status = server.gui.add_markdown("holding")
+        widgets = _GoalWidgets(kind, amplitude, hold, period, joints, status)
+
+        @start.on_click
+        def _(event: viser.GuiEvent) -> None:
+            self._start_goal(event, view.serial, widgets)
+
+        @stop.on_click
+        def _(_event: viser.GuiEvent) -> None:
+            if self._runtime.snapshot().plant_serial == view.serial:
+                self._runtime.stop_goal()
+
+        return widgets
+
+    def _start_goal(self, event: viser.GuiEvent, serial: int, widgets: _GoalWidgets) -> None:
+        snap = self._runtime.snapshot()
+        if snap.plant_serial != serial:  # a folder of a plant that is gone
+            return
+        joints = tuple(j for j, box in enumerate(widgets.joints) if box.value)
+        try:
+            if not joints:
+                raise ValueError("tick at least one joint")
+            if widgets.kind.value == "sine":
+                script = build_sine(snap.info, widgets.amplitude_deg.value, widgets.period_s.value, joints)
+                self._runtime.start_goal("sine", script, repeat=True)
+            else:
+                script = build_steps(snap.info, widgets.amplitude_deg.value, widgets.hold_s.value, joints)
+                self._runtime.start_goal("steps", script, repeat=True)
+        except ValueError as err:
+            self._notify(event, "Goal not started", str(err))
+
+    # -- gains -----------------------------------------------------------------
+
+    def _add_gain_sliders(self, view: _PlantView) -> dict[tuple[str, int], viser.GuiSliderHandle]:
+        """One folder per joint with one slider per gain of the plant's weights schema."""
+        server = self._server
+        assert server is not None
+        info = view.info
+        fields = self._runtime.gain_fields()
+        weights = self._runtime.weights
+        sliders: dict[tuple[str, int], viser.GuiSliderHandle] = {}
+        for j, name in enumerate(info.joint_names):
+            with server.gui.add_folder(f"J{j + 1} {name}", expand_by_default=j == 0):
+                for f in fields:
+                    value = float(getattr(weights, f.name)[j])
+                    slider = server.gui.add_slider(
+                        f.name,
+                        min=f.slider_min,
+                        max=f.slider_max,
+                        step=f.slider_step,
+                        initial_value=_on_step(value, f.slider_min, f.slider_max, f.slider_step),
+                        hint=f.description,
+                    )
+                    slider.on_update(self._gain_callback(view.serial, f, j))
+                    sliders[(f.name, j)] = slider
+        return sliders
+
+    def _gain_callback(self, serial: int, gain: GainField, joint: int) -> Callable[[viser.GuiEvent], None]:
+        """A callback that sets one joint's value of one gain (validated by the schema)."""
+
+        def on_update(event: viser.GuiEvent) -> None:
+            if event.client is None:  # moved by the viewer to follow the runtime
+                return
+            self._touches.touch(event.target)
+            with self._gains_lock:
+                if self._runtime.snapshot().plant_serial != serial:
+                    return
+                values = list(getattr(self._runtime.weights, gain.name))
+                values[joint] = float(event.target.value)
+                try:
+                    self._runtime.patch_weights({gain.name: values})
+                except ValueError as err:
+                    self._notify(event, "Gain refused", str(err))
+
+        return on_update
+
+    # -- command -----------------------------------------------------------------
+
     def _add_input_sliders(self, snap: Snapshot) -> list[viser.GuiSliderHandle]:
         """One slider per input, grouped by joint; returned in the order of ``u``.
 
         Pneumatic plants get chamber pressures in kPa ("J2 p+ (kPa)"), Baxter
         gets q_des in degrees; ranges are ``info.u_min .. info.u_max`` and each
         starts at the plant's current input (its ``rest_input()`` after a build).
+        They command the plant in open loop only (disabled otherwise).
         """
         server = self._server
         assert server is not None
@@ -301,6 +527,7 @@ class Viewer:
         scale = 1.0 if pressure else 180.0 / math.pi
         labels = [_input_label(info, i) for i in range(info.n_inputs)]
         display_order = sorted(range(info.n_inputs), key=lambda i: _input_sort_key(info, i))
+        closed = self._runtime.controller != OPEN_LOOP
         sliders: dict[int, viser.GuiSliderHandle] = {}
         for i in display_order:
             # Ends rounded inwards to 0.1 so the marks read well (a limit within
@@ -312,19 +539,21 @@ class Viewer:
                 min=lo,
                 max=hi,
                 step=0.5,
-                initial_value=float(np.clip(float(snap.u[i]) * scale, lo, hi)),
+                initial_value=_on_step(float(snap.u[i]) * scale, lo, hi, 0.5),
                 hint=f"open-loop input {info.input_names[i]}, {lo:g} .. {hi:g}",
+                disabled=closed,
             )
             slider.on_update(self._slider_callback(snap.plant_serial, i, scale))
             sliders[i] = slider
         return [sliders[i] for i in range(info.n_inputs)]
 
-    def _slider_callback(self, serial: int, index: int, scale: float):
+    def _slider_callback(self, serial: int, index: int, scale: float) -> Callable[[viser.GuiEvent], None]:
         """A callback that writes element ``index`` of the command (other elements kept)."""
 
         def on_update(event: viser.GuiEvent) -> None:
             if event.client is None:  # moved by the viewer to follow the runtime
                 return
+            self._touches.touch(event.target)
             # viser runs callbacks in a thread pool: serialize the read-modify-write
             # so two sliders moved together do not undo each other.
             with self._command_lock:
@@ -336,49 +565,88 @@ class Viewer:
                 u[index] = float(np.clip(event.target.value / scale, lo, hi))
                 try:
                     self._runtime.set_command(u)
-                except ValueError as err:
+                except (ValueError, ControllerActiveError) as err:
                     self._notify(event, "Command refused", str(err))
 
         return on_update
 
-    def _add_plot(self, snap: Snapshot) -> viser.GuiUplotHandle:
+    # -- plots -------------------------------------------------------------------
+
+    def _add_plots(self, snap: Snapshot) -> tuple[viser.GuiUplotHandle, viser.GuiUplotHandle]:
+        """q (solid) and q_goal (dashed) per joint, in deg; the controller's step time, in us."""
         server = self._server
         assert server is not None
         names = snap.info.joint_names
         history = self._runtime.history()
-        data = self._plot_data(history.t_s, history.q_rad)
         series = [viser.uplot.Series(label="t (s)")]
-        for i, name in enumerate(names):
-            series.append(
-                viser.uplot.Series(
-                    label=f"{name} (deg)", stroke=_PLOT_COLORS[i % len(_PLOT_COLORS)], width=2
-                )
-            )
-        return server.gui.add_uplot(
-            data=data,
+        for i in range(len(names)):
+            color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
+            series.append(viser.uplot.Series(label=f"J{i + 1} q", stroke=color, width=2))
+        for i in range(len(names)):
+            color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
+            series.append(viser.uplot.Series(label=f"J{i + 1} goal", stroke=color, width=1.5, dash=_GOAL_DASH))
+        scales = {"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)}
+        angles = server.gui.add_uplot(
+            data=self._angle_data(history),
             series=tuple(series),
-            title="Joint angles (deg)",
-            scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
+            title="Joint angles q and goals (deg)",
+            scales=scales,
             legend=viser.uplot.Legend(show=True),
             aspect=1.4,
         )
+        steps = server.gui.add_uplot(
+            data=self._step_data(history, snap.control.rate_hz),
+            series=(
+                viser.uplot.Series(label="t (s)"),
+                viser.uplot.Series(label="step (us)", stroke="#444444", width=1.5),
+                viser.uplot.Series(label="period (us)", stroke="#d62728", width=1, dash=_GOAL_DASH),
+            ),
+            title="Controller step time (us, longest per 10 ms)",
+            scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
+            legend=viser.uplot.Legend(show=True),
+            aspect=2.2,
+        )
+        return angles, steps
 
     @staticmethod
-    def _plot_data(t_s: np.ndarray, q_rad: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _window(history: History) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of the last ``_PLOT_WINDOW_S`` of ``history`` (at least two, repeated if need be)."""
+        t_s = history.t_s
         if len(t_s) >= 2:
-            keep = t_s >= t_s[-1] - _PLOT_WINDOW_S
-            t_s, q_rad = t_s[keep], q_rad[keep]
-        if len(t_s) < 2:  # uPlot wants at least two points
-            t_s = np.array([0.0, 1e-3]) if len(t_s) == 0 else np.array([t_s[0], t_s[0] + 1e-3])
-            q_rad = np.zeros((2, q_rad.shape[1])) if len(q_rad) == 0 else np.repeat(q_rad[:1], 2, 0)
-        q_deg = np.rad2deg(q_rad)
-        return (t_s, *(q_deg[:, j] for j in range(q_deg.shape[1])))
+            keep = np.flatnonzero(t_s >= t_s[-1] - _PLOT_WINDOW_S)
+        else:
+            keep = np.arange(len(t_s))
+        if len(keep) == 0:
+            return np.array([0.0, 1e-3]), np.array([], int)
+        if len(keep) < 2:  # uPlot wants at least two points
+            return np.array([t_s[keep[0]], t_s[keep[0]] + 1e-3]), np.repeat(keep, 2)
+        return t_s[keep], keep
+
+    @classmethod
+    def _angle_data(cls, history: History) -> tuple[np.ndarray, ...]:
+        """t, then q per joint, then q_goal per joint, in deg."""
+        t_s, keep = cls._window(history)
+        n = history.q_rad.shape[1]
+        if len(keep) == 0:
+            zeros = np.zeros(2)
+            return (t_s, *([zeros] * (2 * n)))
+        q_deg = np.rad2deg(history.q_rad[keep])
+        goal_deg = np.rad2deg(history.q_goal_rad[keep])
+        return (t_s, *(q_deg[:, j] for j in range(n)), *(goal_deg[:, j] for j in range(n)))
+
+    @classmethod
+    def _step_data(cls, history: History, rate_hz: float) -> tuple[np.ndarray, ...]:
+        """t, the longest step per sample and the control period, in us."""
+        t_s, keep = cls._window(history)
+        step_us = history.step_time_us[keep] if len(keep) else np.zeros(2)
+        return t_s, step_us, np.full(len(t_s), 1e6 / rate_hz)
 
     def _remove_plant_view(self) -> None:
         view, self._view = self._view, None
         if view is None:
             return
-        view.folder.remove()
+        for folder in view.folders:
+            folder.remove()
         view.root.remove()
 
     @staticmethod
@@ -465,14 +733,16 @@ class Viewer:
         view.last_q_rad = q_rad.copy()
 
     def _update_gui(self, snap: Snapshot) -> None:
-        """Refresh the plot, the status line, and slider positions from the runtime."""
+        """Refresh plots, status lines and widget positions from the runtime."""
         view = self._view
         if view is None or view.serial != snap.plant_serial:
             return
-        if view.plot is not None:
-            history = self._runtime.history()
-            if history.q_rad.shape[1:] == (view.info.n_joints,):
-                view.plot.data = self._plot_data(history.t_s, history.q_rad)
+        history = self._runtime.history()
+        if history.q_rad.shape[1:] == (view.info.n_joints,):
+            if view.plot is not None:
+                view.plot.data = self._angle_data(history)
+            if view.step_plot is not None:
+                view.step_plot.data = self._step_data(history, snap.control.rate_hz)
         if self._status is not None:
             stats = snap.stats
             self._status.content = (
@@ -480,19 +750,42 @@ class Viewer:
                 f"loop {stats.loop_rate_hz:.0f} Hz · RTF {stats.real_time_factor:.2f} · "
                 f"payload {snap.payload_kg:.2f} kg"
             )
-        self._sync_sliders(view, snap)
+        mode = self._runtime.controller
+        if self._controller_status is not None:
+            self._controller_status.content = _controller_status(snap.control)
+        dropdown = self._controller_dropdown
+        if dropdown is not None and dropdown.value != mode and not self._touches.recent(dropdown):
+            dropdown.value = mode
+        if view.goal is not None:
+            self._update_goal_widgets(view, view.goal, snap.measurement.t_s)
+        self._sync_sliders(view, snap, closed=mode != OPEN_LOOP)
+        self._sync_gains(view)
 
-    @staticmethod
-    def _sync_sliders(view: _PlantView, snap: Snapshot) -> None:
-        """Follow commands that came from elsewhere (REST API, reset)."""
+    def _update_goal_widgets(self, view: _PlantView, widgets: _GoalWidgets, t_s: float) -> None:
+        """Show hold or period for the chosen kind, and the goal's status."""
+        steps = widgets.kind.value == "steps"
+        if widgets.hold_s.visible != steps:
+            widgets.hold_s.visible = steps
+            widgets.period_s.visible = not steps
+        status = _goal_status(self._runtime.goal, t_s)
+        if status != view.last_goal_status:
+            widgets.status.content = status
+            view.last_goal_status = status
+
+    def _sync_sliders(self, view: _PlantView, snap: Snapshot, *, closed: bool) -> None:
+        """Follow commands that came from elsewhere (the controller, REST API, reset)."""
         if len(snap.u) != len(view.sliders):
             return
         scale = 1.0 if view.info.input_kind == InputKind.PRESSURE else 180.0 / math.pi
-        now = time.time()
         for slider, u_i in zip(view.sliders, snap.u):
-            target = float(u_i) * scale
-            if abs(slider.value - target) <= 0.5 * slider.step:
-                continue
-            if now - slider.update_timestamp < _USER_GRACE_S:
-                continue
-            slider.value = float(np.clip(target, slider.min, slider.max))
+            if slider.disabled != closed:
+                slider.disabled = closed
+            self._touches.sync_slider(slider, float(u_i) * scale)
+
+    def _sync_gains(self, view: _PlantView) -> None:
+        """Follow gains set elsewhere (REST API)."""
+        weights = self._runtime.weights
+        for (name, joint), slider in view.gain_sliders.items():
+            values = getattr(weights, name, None)
+            if values is not None and joint < len(values):
+                self._touches.sync_slider(slider, float(values[joint]))

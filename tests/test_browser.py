@@ -1,10 +1,13 @@
 """End to end: an operator drives `softarm serve` from headless Chromium.
 
-Starts the real console as a subprocess on free ports, opens the operator page,
-moves a chamber-pressure slider in the embedded viser view and checks that the
-joint angle reported by the REST API follows; then stops the console with
-SIGINT and checks that it exits cleanly and frees both ports. A screenshot of
-the 3D view lands in test-artifacts/console.png.
+Starts the real console as a subprocess on free ports and opens the operator
+page. In open loop, moves a chamber-pressure slider in the embedded viser view
+and checks that the joint angle reported by the REST API follows; then stops
+the console with SIGINT and checks that it exits cleanly and frees both ports.
+Under CT-MPC (the default), moves a gain slider and starts a step goal from the
+viser GUI and checks that the API sees the new gain and that the arm follows
+the goal. Screenshots of the 3D view land in test-artifacts/console.png and
+test-artifacts/console-mpc.png.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import pytest
 from conftest import port_is_free
 
 pytestmark = pytest.mark.browser
+
+PlaywrightTimeoutError = pytest.importorskip("playwright.sync_api").TimeoutError
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -69,19 +74,52 @@ def chromium():
         browser.close()
 
 
+def labelled(frame, label: str, timeout_s: float = 90.0):
+    """The viser input labelled ``label`` (the first, if several are: e.g. J1's gains).
+
+    viser renders ``<label for=ID>`` next to an input (or a Mantine slider root) with
+    that ID (the element's server-side id, stable across a re-render of the panel).
+    Retries while the panel is (re)rendered, e.g. after a websocket reconnect on a
+    loaded machine.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        label_el = frame.locator("label").get_by_text(label, exact=True).first
+        try:
+            label_el.wait_for(timeout=10_000)
+            target = frame.locator(f'[id="{label_el.get_attribute("for", timeout=5_000)}"]')
+            target.wait_for(state="attached", timeout=5_000)
+            return target
+        except PlaywrightTimeoutError:
+            if time.monotonic() > deadline:
+                raise
+
+
 def slider_thumb(frame, label: str):
     """The thumb (role "slider") of the viser slider labelled ``label``.
 
-    viser renders ``<label for=ID>`` next to a Mantine slider whose root has that ID.
+    By CSS, not by accessible role: the role query leaves out a disabled slider's thumb.
     """
-    label_el = frame.locator("label").get_by_text(label, exact=True)
-    label_el.wait_for(timeout=60_000)
-    slider_id = label_el.get_attribute("for")
-    return frame.locator(f'[id="{slider_id}"]').get_by_role("slider")
+    return labelled(frame, label).locator('[role="slider"]')
+
+
+def choose(frame, label: str, option: str) -> None:
+    """Pick ``option`` in the viser dropdown labelled ``label``."""
+    labelled(frame, label).click()
+    frame.get_by_role("option", name=option, exact=True).click()
+
+
+def open_console(chromium, served):
+    """The operator page with the embedded viser view loaded; returns (page, viser frame)."""
+    console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
+    page = chromium.new_page(viewport={"width": 1400, "height": 900})
+    page.goto(console_url)
+    page.wait_for_function("document.getElementById('viser').src.startsWith('http')")
+    return page, page.frame_locator("iframe#viser")
 
 
 def test_operator_moves_a_joint_from_the_browser(chromium, start_serve, artifacts_dir: Path) -> None:
-    with start_serve("--plant", "king-louie") as served:
+    with start_serve("--plant", "king-louie", "--controller", "open-loop") as served:
         console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
         viser_url = served.wait_for_line(r"3D view:\s+(\S+)").group(1)
         assert console_url == f"http://127.0.0.1:{served.api_port}/"
@@ -129,14 +167,82 @@ def test_operator_moves_a_joint_from_the_browser(chromium, start_serve, artifact
             )
 
             # Switch the plant from the viser GUI: the sliders are rebuilt for it.
-            frame.get_by_role("combobox").click()
-            frame.get_by_role("option", name="grub", exact=True).click()
+            choose(frame, "Plant", "grub")
             wait_until(lambda: get_json(f"{api}/api/health")["plant"] == "grub", "the plant switch")
-            wait_until(lambda: frame.get_by_role("slider").count() == 2, "the Grub's two sliders")
+            slider_thumb(frame, "J1 p- (kPa)").wait_for(timeout=30_000)
+            wait_until(lambda: frame.locator("label").get_by_text("J2 p+ (kPa)", exact=True).count() == 0,
+                       "King Louie's sliders to go")
+            assert get_json(f"{api}/api/controller")["name"] == "open-loop"  # the mode survives the switch
         finally:
             page.close()
 
         assert served.interrupt() == 0, served.output()
         assert "stopped" in served.output()
+        assert port_is_free(served.api_port)
+        assert port_is_free(served.viser_port)
+
+
+def test_operator_tunes_mpc_and_steps_the_arm_from_the_browser(chromium, start_serve, artifacts_dir: Path) -> None:
+    with start_serve("--plant", "king-louie") as served:  # CT-MPC, the default
+        api = served.base_url
+        page, frame = open_console(chromium, served)
+        try:
+            assert get_json(f"{api}/api/controller")["name"] == "ct-mpc"
+            # The operator page shows the controller it polls from the API.
+            page.locator("#controller", has_text="ct-mpc").wait_for(timeout=30_000)
+
+            # A weight slider: J1's tracking weight alpha to the top of its range.
+            alpha = slider_thumb(frame, "alpha")  # the first: J1's folder is open
+            alpha.focus()
+            alpha.press("End")
+            slider_max = float(alpha.get_attribute("aria-valuemax"))
+            gains = wait_until(
+                lambda: (g := get_json(f"{api}/api/gains"))["alpha"][0] == pytest.approx(slider_max) and g,
+                "GET /api/gains to show the new alpha",
+            )
+            assert gains["alpha"][1:] == [10.0, 10.0, 10.0]  # the other joints keep theirs
+            # The sliders of the open-loop command are inactive under a controller.
+            assert slider_thumb(frame, "J1 p+ (kPa)").get_attribute("aria-disabled") == "true"
+
+            # A step goal from the Goal folder: 20 deg on links 3 and 4 only.
+            for label in ("J1 kl_shoulder_abduction", "J2 kl_shoulder_flexion"):
+                box = labelled(frame, label)
+                box.uncheck()
+                assert not box.is_checked()
+            hold = slider_thumb(frame, "Hold (s)")
+            hold.focus()
+            hold.press("End")  # hold each goal as long as the slider allows
+            frame.get_by_role("button", name="Start", exact=True).click()
+            goal = wait_until(lambda: (g := get_json(f"{api}/api/goal"))["running"] and g, "the goal to start")
+            assert goal["kind"] == "steps"
+
+            def following() -> dict | bool:
+                s = get_json(f"{api}/api/state")
+                goal_deg = [math.degrees(v) for v in s["q_goal_rad"]]
+                q_deg = [math.degrees(v) for v in s["q_rad"]]
+                stepped = goal_deg[2] == pytest.approx(20.0) and goal_deg[3] == pytest.approx(20.0)
+                close = all(abs(goal_deg[j] - q_deg[j]) < 0.5 * 20.0 for j in (2, 3))
+                return stepped and close and s
+
+            state = wait_until(following, "links 3 and 4 to follow the step", timeout_s=60.0)
+            assert state["q_goal_rad"][:2] == [0.0, 0.0]
+            assert state["controller"] == "ct-mpc" and state["step_time_us"] > 0.0
+
+            # The 3D view with the arm on its way, and the live plots.
+            page.wait_for_timeout(1000)
+            shot = artifacts_dir / "console-mpc.png"
+            page.screenshot(path=str(shot))
+            assert shot.stat().st_size > 10_000
+
+            # Another controller from the GUI; Stop holds the goal.
+            choose(frame, "Controller", "integrator")
+            wait_until(lambda: get_json(f"{api}/api/controller")["active"] == "integrator", "the integrator")
+            frame.get_by_role("button", name="Stop", exact=True).click()
+            wait_until(lambda: not get_json(f"{api}/api/goal")["running"], "the goal to stop")
+            assert get_json(f"{api}/api/controller")["faults"] == 0
+        finally:
+            page.close()
+
+        assert served.interrupt() == 0, served.output()
         assert port_is_free(served.api_port)
         assert port_is_free(served.viser_port)

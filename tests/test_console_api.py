@@ -24,7 +24,8 @@ JSON = {"content-type": "application/json"}
 
 @pytest.fixture
 def runtime() -> Iterator[Runtime]:
-    with Runtime("king-louie") as rt:
+    """King Louie in open loop: the inputs are the operator's (see test_console_control.py for closed loop)."""
+    with Runtime("king-louie", controller="open-loop") as rt:
         yield rt
 
 

@@ -10,6 +10,7 @@ import sys
 import urllib.request
 
 from conftest import REPO_ROOT, free_port, port_is_free
+from console.cli import build_parser
 
 
 def get_json(url: str) -> dict:
@@ -85,3 +86,20 @@ def test_unknown_plant_is_refused_by_the_cli() -> None:
     )
     assert result.returncode == 2
     assert "pr2" in result.stderr and "king-louie" in result.stderr
+
+
+def test_the_cli_offers_the_console_s_controller_modes() -> None:
+    from console.cli import CONTROLLER_CHOICES
+    from console.control import CONTROL_MODES, DEFAULT_MODE
+
+    assert CONTROLLER_CHOICES == CONTROL_MODES
+    assert build_parser().parse_args(["serve"]).controller == DEFAULT_MODE == "ct-mpc"
+
+
+def test_unknown_controller_is_refused_by_the_cli() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "console.cli", "serve", "--controller", "pid"],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 2
+    assert "pid" in result.stderr and "ct-mpc" in result.stderr and "open-loop" in result.stderr

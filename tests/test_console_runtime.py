@@ -35,7 +35,7 @@ def wait_for(predicate, what: str, timeout_s: float = 30.0) -> None:
 
 
 def test_a_plant_slower_than_real_time_drops_its_backlog_and_stays_responsive() -> None:
-    with Runtime("grub", plant_factory=SlowPlant, max_catch_up_steps=5) as rt:
+    with Runtime("grub", controller="open-loop", plant_factory=SlowPlant, max_catch_up_steps=5) as rt:
         wait_for(lambda: rt.snapshot().stats.overruns > 0, "an overrun")
         # Still responsive: a command is taken and held.
         u = rt.command
@@ -51,7 +51,7 @@ def test_a_plant_slower_than_real_time_drops_its_backlog_and_stays_responsive() 
 
 
 def test_command_is_held_and_validated_against_the_running_plant() -> None:
-    with Runtime("king-louie") as rt:
+    with Runtime("king-louie", controller="open-loop") as rt:
         rest = rt.command
         assert np.allclose(rest, rt.rest_input())
         with pytest.raises(ValueError, match=r"u\[7\].*above.*137\.9 kPa"):
