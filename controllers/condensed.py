@@ -13,11 +13,13 @@ Eq 3.40-3.41 for the pneumatic arms (Q: alpha on q; R: beta; S: gamma with
 u_target = p_target). The states are eliminated (x_k = A^k x0 + ...), so
 each problem is a dense box QP in T * nu variables (:mod:`controllers.qp`).
 
-The condensing is a compiled loop (:func:`controllers.kernels.condense`)
-over the impulse responses A^m B of the weighted states, and an exact
-shortcut keeps the hot path short: a problem whose unconstrained minimizer
-already satisfies the bounds takes it (for a convex QP that is the
-constrained optimum) without calling the QP solver. A problem the solver fails on falls back to the previous plan,
+An exact shortcut keeps the hot path short: the unconstrained minimizer is
+found first by a Riccati recursion (:func:`controllers.kernels.lq_unconstrained`,
+O(T) in the horizon), and a problem whose minimizer already satisfies the
+bounds takes it (for a convex QP that is the constrained optimum) without
+building or solving a QP. Only the others are condensed (a compiled loop over
+the impulse responses A^m B of the weighted states,
+:func:`controllers.kernels.condense`) and sent to the QP solver. A problem the solver fails on falls back to the previous plan,
 shifted by one step and clamped to the bounds, and is counted.
 """
 
@@ -29,13 +31,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.discretization import AffineModel
-from controllers.kernels import condense, solve_unconstrained
+from controllers.kernels import condense, lq_unconstrained
 from controllers.qp import BoxQPSolver, make_solver
 
 __all__ = ["QuadraticCost", "Plan", "CondensedMPC"]
 
-# Up to this many variables the compiled Cholesky beats LAPACK's call overhead (measured).
-_COMPILED_SOLVE_MAX = 96
+
 
 
 @dataclass(frozen=True)
@@ -129,21 +130,16 @@ class CondensedMPC:
         t0 = time.perf_counter()
         b, t, nu = self.batch, self.horizon, self.nu
         c = np.ascontiguousarray
-        h, f = condense(
+        terms = (
             c(model.A), c(model.B), c(model.w), c(x0), c(x_ref), c(u_prev), c(cost.state_weight),
             c(cost.rate_weight), c(cost.target_weight), c(cost.u_target), t,
         )
         lb, ub = self._bounds(u_min, u_max)
 
-        # Unconstrained minimizers; where they respect the bounds they are optimal.
-        if self.shortcut and t * nu <= _COMPILED_SOLVE_MAX:
-            plans, unconstrained = solve_unconstrained(h, f, lb, ub)
-        elif self.shortcut:  # large coupled problems: LAPACK's blocked LU is faster
-            try:
-                plans = np.linalg.solve(h, -f[..., None])[..., 0]
-                unconstrained = np.all((plans >= lb - 1e-9) & (plans <= ub + 1e-9) & np.isfinite(plans), axis=1)
-            except np.linalg.LinAlgError:
-                plans, unconstrained = np.zeros((b, t * nu)), np.zeros(b, bool)
+        # The unconstrained optimum by a Riccati recursion; where it respects the
+        # bounds it is the constrained optimum too, and no QP is built or solved.
+        if self.shortcut:
+            plans, unconstrained = lq_unconstrained(*terms, lb, ub)
         else:
             plans, unconstrained = np.zeros((b, t * nu)), np.zeros(b, bool)
         ok = unconstrained.copy()
@@ -152,6 +148,7 @@ class CondensedMPC:
         iterations = np.zeros(b, int)
         solver_time = 0.0
         if not unconstrained.all():
+            h, f = condense(*terms)
             previous = self._shifted_previous(u_prev, u_min, u_max).reshape(b, t * nu)
             for i in np.flatnonzero(~unconstrained):
                 solution = self._solvers[i].solve(h[i], f[i], lb[i], ub[i], previous[i])

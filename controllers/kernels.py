@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["expm_stack", "c2d_affine", "decouple_groups", "condense", "solve_unconstrained"]
+__all__ = ["expm_stack", "c2d_affine", "decouple_groups", "condense", "lq_unconstrained"]
 
 _TAYLOR_DEGREE = 10
 
@@ -152,52 +152,6 @@ def condense(
 
 
 @njit(cache=True)
-def solve_unconstrained(h: np.ndarray, f: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per problem, the minimizer -H^-1 f (Cholesky) and whether it lies within
-    lb..ub (then it is the box-constrained optimum too). A Hessian that is not
-    positive definite gives ``inside = False``, so the QP solver decides."""
-    b, n = f.shape[0], f.shape[1]
-    x_out = np.zeros((b, n))
-    inside = np.zeros(b, np.bool_)
-    low = np.empty((n, n))
-    y = np.empty(n)
-    for i in range(b):
-        ok = True
-        for r in range(n):  # H = L L'
-            for c in range(r + 1):
-                acc = h[i, r, c]
-                for k in range(c):
-                    acc -= low[r, k] * low[c, k]
-                if r == c:
-                    if acc <= 0.0:
-                        ok = False
-                        break
-                    low[r, r] = np.sqrt(acc)
-                else:
-                    low[r, c] = acc / low[c, c]
-            if not ok:
-                break
-        if not ok:
-            continue
-        for r in range(n):  # L y = -f
-            acc = -f[i, r]
-            for k in range(r):
-                acc -= low[r, k] * y[k]
-            y[r] = acc / low[r, r]
-        feasible = True
-        for r in range(n - 1, -1, -1):  # L' x = y
-            acc = y[r]
-            for k in range(r + 1, n):
-                acc -= low[k, r] * x_out[i, k]
-            x_out[i, r] = acc / low[r, r]
-            v = x_out[i, r]
-            if not (v >= lb[i, r] - 1e-9 and v <= ub[i, r] + 1e-9):  # NaN fails too
-                feasible = False
-        inside[i] = feasible
-    return x_out, inside
-
-
-@njit(cache=True)
 def c2d_affine(a: np.ndarray, b: np.ndarray, c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A_d, B_d, w of one affine model: exp(dt [[A, B, c], [0, 0, 0]]) split up."""
     nx, nu = a.shape[0], b.shape[1]
@@ -248,3 +202,193 @@ def decouple_groups(
                 acc -= v * u0[input_groups[g, k]]
             d_g[g, r] = acc
     return a_g, b_g, d_g
+
+
+@njit(cache=True)
+def lq_unconstrained(
+    a: np.ndarray, bm: np.ndarray, w: np.ndarray, x0: np.ndarray, x_ref: np.ndarray, u_prev: np.ndarray,
+    state_w: np.ndarray, rate_w: np.ndarray, target_w: np.ndarray, u_target: np.ndarray, horizon: int,
+    lb: np.ndarray, ub: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The unconstrained minimizer of the condensed cost by a Riccati recursion,
+    and whether it lies within lb..ub.
+
+    The minimizer of :func:`condense`'s 0.5 U'HU + f'U, in O(T (nx + nu)^3)
+    instead of the O((T nu)^3) of factoring H: the state is augmented with the
+    previous input, z_k = [x_k, u_{k-1}], so the rate term is a stage cost;
+    V_k(z) = z'P z + 2 p'z, u_k = K_k z_k + k_k. A Quu that is not positive
+    definite gives ``inside = False`` (the QP solver then decides).
+    """
+    b, nx, nu = bm.shape[0], bm.shape[1], bm.shape[2]
+    t = horizon
+    nz = nx + nu
+    plans = np.zeros((b, t * nu))
+    inside = np.zeros(b, np.bool_)
+    gain = np.empty((t, nu, nz))
+    ff = np.empty((t, nu))
+    p_mat = np.empty((nz, nz))
+    p_vec = np.empty(nz)
+    pf = np.empty((nz, nz))  # P F (only the first nx columns of F are nonzero)
+    ph = np.empty(nz)
+    pg = np.empty((nz, nu))
+    quu = np.empty((nu, nu))
+    qu = np.empty(nu)
+    qzu = np.empty((nz, nu))
+    qz = np.empty(nz)
+    qzz = np.empty((nz, nz))
+    low = np.empty((nu, nu))
+    rhs = np.empty((nu, nz + 1))
+    z = np.empty(nz)
+    u = np.empty(nu)
+    xn = np.empty(nx)
+    for i in range(b):
+        ai, bi, wi = a[i], bm[i], w[i]
+        # V_T: x_T cost
+        p_mat[:] = 0.0
+        p_vec[:] = 0.0
+        for r in range(nx):
+            p_mat[r, r] = state_w[i, r]
+            p_vec[r] = -state_w[i, r] * x_ref[i, r]
+        ok = True
+        for k in range(t - 1, -1, -1):
+            # next z' = F z + G u + h with F = [[A, 0], [0, 0]], G = [[B], [I]], h = [w, 0]
+            # ph = P h + p
+            for r in range(nz):
+                acc = p_vec[r]
+                for c in range(nx):
+                    acc += p_mat[r, c] * wi[c]
+                ph[r] = acc
+            # PG = P G  (nz x nu)
+            for r in range(nz):
+                for c in range(nu):
+                    acc = p_mat[r, nx + c]
+                    for m in range(nx):
+                        acc += p_mat[r, m] * bi[m, c]
+                    pg[r, c] = acc
+            # Quu = Luu + G'PG; qu = lu + G' ph
+            for r in range(nu):
+                for c in range(nu):
+                    acc = pg[nx + r, c]
+                    for m in range(nx):
+                        acc += bi[m, r] * pg[m, c]
+                    quu[r, c] = acc
+                quu[r, r] += rate_w[i, r] + target_w[i, r]
+                acc = ph[nx + r] - target_w[i, r] * u_target[i, r]
+                for m in range(nx):
+                    acc += bi[m, r] * ph[m]
+                qu[r] = acc
+            # Qzu = Lzu + F'PG: rows 0..nx-1 = A' PG[:nx]; rows nx.. = -R (rate term)
+            qzu[:] = 0.0
+            for r in range(nx):
+                for c in range(nu):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += ai[m, r] * pg[m, c]
+                    qzu[r, c] = acc
+            for r in range(nu):
+                qzu[nx + r, r] -= rate_w[i, r]
+            # qz = lz + F' ph: x rows A' ph[:nx] - Q x_ref (k >= 1); u rows 0
+            qz[:] = 0.0
+            for r in range(nx):
+                acc = 0.0
+                for m in range(nx):
+                    acc += ai[m, r] * ph[m]
+                if k >= 1:
+                    acc -= state_w[i, r] * x_ref[i, r]
+                qz[r] = acc
+            # Qzz = Lzz + F'PF: x block A' P_xx A (+ Q for k >= 1); u block R
+            for r in range(nz):
+                for c in range(nx):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += p_mat[r, m] * ai[m, c]
+                    pf[r, c] = acc
+            qzz[:] = 0.0
+            for r in range(nx):
+                for c in range(nx):
+                    acc = 0.0
+                    for m in range(nx):
+                        acc += ai[m, r] * pf[m, c]
+                    qzz[r, c] = acc
+                if k >= 1:
+                    qzz[r, r] += state_w[i, r]
+            for r in range(nu):
+                qzz[nx + r, nx + r] += rate_w[i, r]
+            # K = -Quu^-1 Qzu', kff = -Quu^-1 qu (Cholesky of the nu x nu Quu)
+            low[:] = 0.0
+            for r in range(nu):
+                for c in range(r + 1):
+                    acc = quu[r, c]
+                    for m in range(c):
+                        acc -= low[r, m] * low[c, m]
+                    if r == c:
+                        if not acc > 0.0:
+                            ok = False
+                            break
+                        low[r, r] = np.sqrt(acc)
+                    else:
+                        low[r, c] = acc / low[c, c]
+                if not ok:
+                    break
+            if not ok:
+                break
+            for r in range(nu):
+                for c in range(nz):
+                    rhs[r, c] = -qzu[c, r]
+                rhs[r, nz] = -qu[r]
+            for c in range(nz + 1):  # solve L L' X = rhs, column by column
+                for r in range(nu):
+                    acc = rhs[r, c]
+                    for m in range(r):
+                        acc -= low[r, m] * rhs[m, c]
+                    rhs[r, c] = acc / low[r, r]
+                for r in range(nu - 1, -1, -1):
+                    acc = rhs[r, c]
+                    for m in range(r + 1, nu):
+                        acc -= low[m, r] * rhs[m, c]
+                    rhs[r, c] = acc / low[r, r]
+            for r in range(nu):
+                for c in range(nz):
+                    gain[k, r, c] = rhs[r, c]
+                ff[k, r] = rhs[r, nz]
+            # P = Qzz + Qzu K, p = qz + Qzu kff (symmetric by construction)
+            for r in range(nz):
+                for c in range(nz):
+                    acc = qzz[r, c]
+                    for m in range(nu):
+                        acc += qzu[r, m] * gain[k, m, c]
+                    p_mat[r, c] = acc
+                acc = qz[r]
+                for m in range(nu):
+                    acc += qzu[r, m] * ff[k, m]
+                p_vec[r] = acc
+        if not ok:
+            continue
+        # forward pass from z_0 = [x0, u_prev]
+        for r in range(nx):
+            z[r] = x0[i, r]
+        for r in range(nu):
+            z[nx + r] = u_prev[i, r]
+        feasible = True
+        for k in range(t):
+            for r in range(nu):
+                acc = ff[k, r]
+                for c in range(nz):
+                    acc += gain[k, r, c] * z[c]
+                u[r] = acc
+                plans[i, k * nu + r] = acc
+                if not (acc >= lb[i, k * nu + r] - 1e-9 and acc <= ub[i, k * nu + r] + 1e-9):
+                    feasible = False
+            for r in range(nx):
+                acc = wi[r]
+                for c in range(nx):
+                    acc += ai[r, c] * z[c]
+                for c in range(nu):
+                    acc += bi[r, c] * u[c]
+                xn[r] = acc
+            for r in range(nx):
+                z[r] = xn[r]
+            for r in range(nu):
+                z[nx + r] = u[r]
+        inside[i] = feasible
+    return plans, inside

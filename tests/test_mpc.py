@@ -245,12 +245,23 @@ def test_unknown_method_is_a_clear_error() -> None:
         LinearizedMPC(plant.load_model("grub"), "xs", 0.01, 10)  # type: ignore[arg-type]
 
 
-def test_unconstrained_shortcut_leaves_indefinite_or_infeasible_problems_to_the_solver() -> None:
-    from controllers.kernels import solve_unconstrained
+@pytest.mark.parametrize("seed", range(4))
+def test_riccati_shortcut_equals_the_condensed_minimizer_and_flags_the_bounds(seed: int) -> None:
+    """The Riccati recursion gives -H^-1 f of the condensed QP, and says which
+    problems it leaves to the solver (outside the bounds)."""
+    from controllers.kernels import condense, lq_unconstrained
 
-    h = np.stack([np.diag([2.0, 1.0]), np.diag([1.0, -1.0]), np.diag([1.0, 1.0])])
-    f = np.array([[-2.0, -1.0], [0.0, 0.0], [-10.0, 0.0]])
-    lb, ub = -np.ones((3, 2)) * 2, np.ones((3, 2)) * 2
-    x, inside = solve_unconstrained(h, f, lb, ub)
-    assert inside.tolist() == [True, False, False]  # fine; not positive definite; outside the box
-    assert np.allclose(x[0], [1.0, 1.0])
+    horizon, nu = 7, 2
+    model, x0, x_ref, u_prev, cost, _ = random_problem(seed + 20, b=3)
+    terms = (model.A, model.B, model.w, x0, x_ref, u_prev, cost.state_weight, cost.rate_weight,
+             cost.target_weight, cost.u_target, horizon)
+    h, f = condense(*terms)
+    reference = np.linalg.solve(h, -f[..., None])[..., 0]
+    wide = np.full((3, horizon * nu), 1e9)
+    plans, inside = lq_unconstrained(*terms, -wide, wide)
+    assert inside.all()
+    assert np.allclose(plans, reference, rtol=1e-9, atol=1e-9)
+    tight = np.abs(reference).max(axis=1, keepdims=True) * np.ones((1, horizon * nu)) * 0.5
+    tight[0] = 1e9  # problem 0 unbounded, the others cut at half their largest input
+    _, inside = lq_unconstrained(*terms, -tight, tight)
+    assert inside.tolist() == [True, False, False]
