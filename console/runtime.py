@@ -42,7 +42,7 @@ from controllers.gains import MPCWeights
 from controllers.goals import GoalScript
 from plant import PLANT_NAMES, load_model
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo
-from plant.model import ArmModel
+from plant.model import ArmModel, validate_payload
 from plant.simulator import SimulatedPlant
 
 from console.control import (
@@ -226,20 +226,9 @@ def validate_command(u: object, info: PlantInfo) -> np.ndarray:
 
 
 def validate_payload_kg(kg: object, info: PlantInfo) -> float:
-    """``kg`` as a float in ``0 .. info.max_payload_kg``, or a ValueError saying why not."""
-    try:
-        value = float(kg)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"payload must be a number of kg, got {kg!r}") from None
-    if not math.isfinite(value):
-        raise ValueError(f"payload must be a finite number of kg, got {value}")
-    if value < 0.0:
-        raise ValueError(f"payload must be >= 0 kg, got {value:g} kg")
-    if value > info.max_payload_kg + _LIMIT_TOLERANCE:
-        raise ValueError(
-            f"payload {value:g} kg exceeds {info.name}'s maximum of {info.max_payload_kg:.3f} kg"
-        )
-    return min(value, info.max_payload_kg)
+    """``kg`` as a float in ``0 .. info.max_payload_kg``, or a ValueError saying
+    why not (:func:`plant.model.validate_payload`, the plant's own check)."""
+    return min(validate_payload(kg, info.max_payload_kg, info.name), info.max_payload_kg)
 
 
 class Runtime:

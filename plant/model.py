@@ -34,8 +34,8 @@ def validate_payload(payload_kg: Any, max_payload_kg: float, plant: str) -> floa
         raise ValueError(f"payload_kg must be finite, got {kg}")
     if kg < 0.0:
         raise ValueError(f"payload_kg must be >= 0, got {kg}")
-    if kg > max_payload_kg + 1e-9:
-        raise ValueError(f"payload_kg {kg} exceeds {plant}'s limit of {max_payload_kg:.3f} kg")
+    if kg > max_payload_kg + 1e-9:  # the slack lets a value that went through kg <-> lb pass
+        raise ValueError(f"payload_kg {kg:g} exceeds {plant}'s maximum of {max_payload_kg:.3f} kg")
     return kg
 
 
