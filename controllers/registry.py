@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
+import numpy as np
+
 from controllers.gains import MPCWeights
 from controllers.integrator import IntegratorGains, IntegratorMPC
 from controllers.mpc import LinearizedMPC
@@ -47,8 +49,6 @@ def make_controller(
             raise ValueError(f"{name} takes no options, got {sorted(options)}")
         return LinearizedMPC(model, _MPC_METHOD[name], dt_s, horizon, weights, joints, backend)
     if name == "integrator":
-        import numpy as np
-
         known = {"ki_1_s", "max_shift_deg"}
         if set(options) - known:
             raise ValueError(f"integrator options are {sorted(known)}, got {sorted(options)}")
