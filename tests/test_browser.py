@@ -64,8 +64,8 @@ def wait_until(predicate, what: str, timeout_s: float = 30.0):
 
 @pytest.fixture(scope="module")
 def chromium():
-    if not CHROMIUM.exists():
-        pytest.skip("Debian's Chromium is not installed (make chromium)")
+    if not CHROMIUM.exists():  # `make test` installs it: a missing browser is a failure, not a skip
+        pytest.fail("Debian's Chromium is not installed at /usr/bin/chromium: run `make chromium` (or `make test`)")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
