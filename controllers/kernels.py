@@ -152,6 +152,18 @@ def condense(
 
 
 @njit(cache=True)
+def _affine_step(a: np.ndarray, b: np.ndarray, w: np.ndarray, x: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    """out = A x + B u + w, without allocating (x and out must not alias)."""
+    for r in range(a.shape[0]):
+        acc = w[r]
+        for k in range(a.shape[1]):
+            acc += a[r, k] * x[k]
+        for k in range(b.shape[1]):
+            acc += b[r, k] * u[k]
+        out[r] = acc
+
+
+@njit(cache=True)
 def c2d_affine(a: np.ndarray, b: np.ndarray, c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A_d, B_d, w of one affine model: exp(dt [[A, B, c], [0, 0, 0]]) split up."""
     nx, nu = a.shape[0], b.shape[1]
@@ -176,15 +188,9 @@ def decouple_groups(
     d_g = x1_g - A_g x0_g - B_g u0_g with x1 = A x0 + B u0 + w."""
     g_count, m = state_groups.shape
     mu = input_groups.shape[1]
-    nx, nu = a.shape[0], b.shape[1]
+    nx = a.shape[0]
     x1 = np.empty(nx)
-    for r in range(nx):
-        acc = w[r]
-        for k in range(nx):
-            acc += a[r, k] * x0[k]
-        for k in range(nu):
-            acc += b[r, k] * u0[k]
-        x1[r] = acc
+    _affine_step(a, b, w, x0, u0, x1)
     a_g = np.empty((g_count, m, m))
     b_g = np.empty((g_count, m, mu))
     d_g = np.empty((g_count, m))
@@ -379,13 +385,7 @@ def lq_unconstrained(
                 plans[i, k * nu + r] = acc
                 if not (acc >= lb[i, k * nu + r] - 1e-9 and acc <= ub[i, k * nu + r] + 1e-9):
                     feasible = False
-            for r in range(nx):
-                acc = wi[r]
-                for c in range(nx):
-                    acc += ai[r, c] * z[c]
-                for c in range(nu):
-                    acc += bi[r, c] * u[c]
-                xn[r] = acc
+            _affine_step(ai, bi, wi, z[:nx], u, xn)
             for r in range(nx):
                 z[r] = xn[r]
             for r in range(nu):

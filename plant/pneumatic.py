@@ -156,17 +156,6 @@ class PneumaticArm(ArmModel):
         """tau+(p+) - tau-(p-) = K_gamma+ p+ - K_gamma- p- (Eq 3.11), N m."""
         return self.params.gamma_plus_nm_kpa * p_plus_kpa - self.params.gamma_minus_nm_kpa * p_minus_kpa
 
-    def joint_torque(self, x: np.ndarray) -> np.ndarray:
-        """Net applied joint torque of Eq 3.10 without gravity, N m."""
-        qd, q = self.split_state(x)
-        pp, pm = self.split_pressures(x)
-        p = self.params
-        return self.chamber_torque(pp, pm) - p.stiffness_nm_rad * q - p.damping_nms_rad * qd
-
-    def pressure_rate(self, p_kpa: np.ndarray, p_des_kpa: np.ndarray) -> np.ndarray:
-        """[p+', p-'] = K_alpha p + K_beta p_des (Eq 3.12), kPa/s, shape (2n,)."""
-        return self._c.alpha * p_kpa + self._c.beta * p_des_kpa
-
     def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Eq 3.13 in its nonlinear form: x = [qd, q, p+, p-], u = [p_des+, p_des-]."""
         c = self._c

@@ -131,10 +131,6 @@ class RigidBody:
             )
         self.set_payload(self._payload_kg, self._mount)
 
-    def link_inertia(self, joint: str) -> pin.Inertia:
-        """Spatial inertia of the body moved by ``joint`` (payload included)."""
-        return pin.Inertia(self.model.inertias[self.model.getJointId(joint)])
-
     # -- dynamics (Eq 3.1) --------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q), shape (n, n), symmetric positive definite, kg m^2."""

@@ -21,6 +21,28 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def wait_until(predicate, what: str, timeout_s: float = 30.0, poll_s: float = 0.02):
+    """Poll ``predicate`` until it returns something truthy (and return that);
+    fail after ``timeout_s`` of wall time."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll_s)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+def assert_refused(response, *words: str) -> str:
+    """422 with a readable string message that mentions every one of ``words``."""
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert isinstance(detail, str)
+    for word in words:
+        assert word.lower() in detail.lower(), f"{word!r} not in {detail!r}"
+    return detail
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import port_is_free
+from conftest import port_is_free, wait_until
 
 pytestmark = pytest.mark.browser
 
@@ -49,17 +49,6 @@ def put_json(url: str, body: dict) -> dict:
     )
     with urllib.request.urlopen(request, timeout=10) as response:
         return json.load(response)
-
-
-def wait_until(predicate, what: str, timeout_s: float = 30.0):
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")

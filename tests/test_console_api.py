@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from conftest import assert_refused
+
 from console.app import create_app
 from console.runtime import Runtime
 
@@ -49,16 +51,6 @@ def wait_sim_time(client: TestClient, duration_s: float, deadline_s: float = 30.
             return state
         time.sleep(0.02)
     pytest.fail(f"simulated time did not advance {duration_s} s within {deadline_s} s of wall time")
-
-
-def assert_refused(response, *words: str) -> str:
-    """422 with a readable string message that mentions every one of ``words``."""
-    assert response.status_code == 422, response.text
-    detail = response.json()["detail"]
-    assert isinstance(detail, str)
-    for word in words:
-        assert word.lower() in detail.lower(), f"{word!r} not in {detail!r}"
-    return detail
 
 
 def test_health_reports_plant_rate_and_viewer(client: TestClient) -> None:

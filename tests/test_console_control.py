@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from conftest import assert_refused, wait_until
+
 from console.app import create_app
 from console.control import CONTROL_MODES, ControlSpec, build_controller
 from console.goal import build_steps
@@ -29,30 +31,10 @@ from plant.simulator import SimulatedPlant
 JSON = {"content-type": "application/json"}
 
 
-def wait_for(predicate: Callable[[], object], what: str, timeout_s: float = 30.0):
-    """Poll ``predicate`` until it returns something truthy; fail after ``timeout_s`` of wall time."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    pytest.fail(f"timed out waiting for {what}")
-
-
 def wait_sim_s(rt: Runtime, duration_s: float, timeout_s: float = 60.0) -> None:
     """Wait until the simulation has advanced ``duration_s``."""
     start = rt.sim_time_s()
-    wait_for(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
-
-
-def assert_refused(response, *words: str) -> str:
-    assert response.status_code == 422, response.text
-    detail = response.json()["detail"]
-    assert isinstance(detail, str)
-    for word in words:
-        assert word.lower() in detail.lower(), f"{word!r} not in {detail!r}"
-    return detail
+    wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
 
 
 @dataclass
@@ -82,7 +64,7 @@ def kl() -> Iterator[tuple[Runtime, TestClient]]:
 
 def test_the_console_starts_in_ct_mpc_and_reports_it(kl) -> None:
     rt, client = kl
-    wait_for(lambda: rt.snapshot().control.ticks > 10, "control ticks")
+    wait_until(lambda: rt.snapshot().control.ticks > 10, "control ticks")
     health = client.get("/api/health").json()
     assert health["controller"] == "ct-mpc"
     assert health["control_rate_hz"] >= 0.0
@@ -103,13 +85,13 @@ def test_controller_switch_via_the_api_and_unknown_names_are_refused(kl) -> None
         response = client.put("/api/controller", json={"name": name})
         assert response.status_code == 200, response.text
         assert response.json()["name"] == name
-        wait_for(lambda: (s := rt.snapshot().control).mode == name and s.ticks > 3, f"{name} to tick")
+        wait_until(lambda: (s := rt.snapshot().control).mode == name and s.ticks > 3, f"{name} to tick")
     detail = assert_refused(client.put("/api/controller", json={"name": "pid"}), "pid")
     for name in CONTROL_MODES:
         assert name in detail  # lists the known ones
     assert client.get("/api/controller").json()["name"] == "ct-mpc"
     ticks = rt.snapshot().control.ticks
-    wait_for(lambda: rt.snapshot().control.ticks > ticks, "the controller to keep ticking")
+    wait_until(lambda: rt.snapshot().control.ticks > ticks, "the controller to keep ticking")
 
 
 def test_open_loop_commands_need_open_loop(kl) -> None:
@@ -118,7 +100,7 @@ def test_open_loop_commands_need_open_loop(kl) -> None:
     assert response.status_code == 409, response.text
     assert "open-loop" in response.json()["detail"]
     assert client.put("/api/controller", json={"name": "open-loop"}).status_code == 200
-    wait_for(lambda: rt.snapshot().control.mode == "open-loop", "open loop")
+    wait_until(lambda: rt.snapshot().control.mode == "open-loop", "open loop")
     u = [35.0] * 8
     u[1], u[5] = 80.0, 10.0
     response = client.put("/api/command", json={"u": u})
@@ -137,11 +119,11 @@ def test_a_plant_switch_rebuilds_the_controller_for_the_new_plant() -> None:
         name, plant, controller = spy.built[-1]
         assert (name, plant) == ("ts-mpc", "grub")
         assert rt.weights == PressureMPCWeights(alpha=(10.0,), beta=(0.7,), gamma=(5e-5,), p_target_kpa=(35.0,))
-        wait_for(lambda: rt.snapshot().control.ticks > 5, "the grub's controller to tick")
+        wait_until(lambda: rt.snapshot().control.ticks > 5, "the grub's controller to tick")
         assert controller.model is not None and controller.model.n_joints == 1
         rt.switch_plant("baxter")
         assert spy.built[-1][:2] == ("ts-mpc", "baxter")
-        stats = wait_for(lambda: (s := rt.snapshot().control).ticks > 5 and s, "Baxter's controller to tick")
+        stats = wait_until(lambda: (s := rt.snapshot().control).ticks > 5 and s, "Baxter's controller to tick")
         assert (stats.rate_hz, stats.horizon) == (200.0, 20)  # thesis: physical Baxter, 200 Hz, T_c = 20
 
 
@@ -167,7 +149,7 @@ def test_reset_restarts_the_controller_with_the_same_mode_and_weights(kl) -> Non
     assert client.get("/api/gains").json()["beta"] == [1.0] * 4
     goal = client.get("/api/goal").json()
     assert goal["kind"] == "hold" and goal["q_goal_rad"] == [0.0] * 4
-    wait_for(lambda: rt.snapshot().control.ticks > 5, "the controller to tick after the reset")
+    wait_until(lambda: rt.snapshot().control.ticks > 5, "the controller to tick after the reset")
 
 
 def test_ticks_keep_the_control_rate_in_sim_time() -> None:
@@ -207,12 +189,12 @@ def test_patch_gains_changes_what_the_controller_uses() -> None:
         assert response.json()["alpha"] == [10.0, 12.0, 10.0, 10.0]
         assert response.json()["beta"] == before["beta"]  # the others are kept
         controller = spy.last()
-        wait_for(lambda: rt.active_weights.alpha == (10.0, 12.0, 10.0, 10.0), "the loop to swap the weights in")
+        wait_until(lambda: rt.active_weights.alpha == (10.0, 12.0, 10.0, 10.0), "the loop to swap the weights in")
         assert controller.weights.alpha == (10.0, 12.0, 10.0, 10.0)  # the controller's own copy
         assert client.get("/api/gains").json()["alpha"] == [10.0, 12.0, 10.0, 10.0]
         # One number sets every joint.
         assert client.patch("/api/gains", json={"gamma": 0}).json()["gamma"] == [0.0] * 4
-        wait_for(lambda: controller.weights.gamma == (0.0,) * 4, "gamma = 0 in the controller")
+        wait_until(lambda: controller.weights.gamma == (0.0,) * 4, "gamma = 0 in the controller")
         # A new controller starts with the weights in force.
         client.put("/api/controller", json={"name": "fs-mpc"})
         assert spy.last().weights.alpha == (10.0, 12.0, 10.0, 10.0)
@@ -249,7 +231,7 @@ def test_baxter_gains_have_no_pressure_target() -> None:
         assert_refused(client.patch("/api/gains", json={"p_target_kpa": [1.0] * 7}), "p_target_kpa")
         # In open loop the gains wait for the next controller.
         assert client.patch("/api/gains", json={"alpha": 4.0}).status_code == 200
-        wait_for(lambda: rt.active_weights.alpha == (4.0,) * 7, "the weights to be in force")
+        wait_until(lambda: rt.active_weights.alpha == (4.0,) * 7, "the weights to be in force")
 
 
 # -- goals ---------------------------------------------------------------------------
@@ -391,7 +373,7 @@ def test_a_controller_that_raises_does_not_kill_the_loop() -> None:
     # Every other step raises; the others ask for far too much pressure in one chamber.
     built, factory = faulty_factory(lambda k: np.array([500.0, -50.0]))
     with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
-        stats = wait_for(lambda: (s := rt.snapshot().control).faults >= 5 and s, "faults")
+        stats = wait_until(lambda: (s := rt.snapshot().control).faults >= 5 and s, "faults")
         assert rt.running and rt.snapshot().stats.running
         assert "RuntimeError: solver exploded" in stats.last_fault
         assert stats.clamped_commands >= 1  # counted, not silently clipped by the plant
@@ -405,7 +387,7 @@ def test_a_controller_that_raises_does_not_kill_the_loop() -> None:
             time.sleep(0.01)
         assert not (rt.snapshot().faults & Fault.CLAMPED_COMMAND)
         t0 = rt.sim_time_s()
-        wait_for(lambda: rt.sim_time_s() > t0 + 0.2, "sim time to go on")
+        wait_until(lambda: rt.sim_time_s() > t0 + 0.2, "sim time to go on")
         # The API keeps answering and reports the fault.
         with TestClient(create_app(rt, None)) as client:
             ctl = client.get("/api/controller").json()
@@ -416,7 +398,7 @@ def test_a_controller_that_raises_does_not_kill_the_loop() -> None:
 def test_a_fault_on_a_pneumatic_plant_writes_the_rest_input() -> None:
     _built, factory = faulty_factory(lambda k: np.array([100.0, 20.0]), every=1)  # every step raises
     with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
-        wait_for(lambda: rt.snapshot().control.faults >= 3, "faults")
+        wait_until(lambda: rt.snapshot().control.faults >= 3, "faults")
         assert rt.command == pytest.approx(rt.rest_input())
 
 
@@ -429,7 +411,7 @@ def test_a_fault_on_baxter_holds_the_last_valid_command() -> None:
 
     _built, factory = faulty_factory(output, every=10**9)
     with Runtime("baxter", controller_factory=factory, warm_up=False) as rt:
-        stats = wait_for(lambda: (s := rt.snapshot().control).faults >= 3 and s, "NaN commands as faults")
+        stats = wait_until(lambda: (s := rt.snapshot().control).faults >= 3 and s, "NaN commands as faults")
         assert "non-finite" in stats.last_fault
         assert rt.command == pytest.approx(held)
 
@@ -437,11 +419,11 @@ def test_a_fault_on_baxter_holds_the_last_valid_command() -> None:
 def test_weights_are_swapped_in_between_steps_never_inside_one() -> None:
     built, factory = faulty_factory(lambda k: np.array([35.0, 35.0]), every=10**9)
     with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
-        controller = wait_for(lambda: built and built[-1].steps > 3 and built[-1], "the fake to step")
+        controller = wait_until(lambda: built and built[-1].steps > 3 and built[-1], "the fake to step")
         for k in range(30):
             rt.patch_weights({"alpha": [float(k)]})
             time.sleep(0.003)
-        wait_for(lambda: rt.active_weights.alpha == (29.0,), "the last weights in force")
+        wait_until(lambda: rt.active_weights.alpha == (29.0,), "the last weights in force")
         assert controller.weights_swaps >= 1
         assert not controller.swapped_inside_step
 
@@ -463,11 +445,11 @@ def test_a_slow_controller_misses_deadlines_and_the_physics_goes_on() -> None:
             return type("Out", (), {"u": self.u})()
 
     with Runtime("grub", controller_factory=lambda *args: Slow(), warm_up=False) as rt:
-        stats = wait_for(lambda: (s := rt.snapshot().control).deadline_misses >= 5 and s, "deadline misses")
+        stats = wait_until(lambda: (s := rt.snapshot().control).deadline_misses >= 5 and s, "deadline misses")
         assert stats.skipped_ticks >= 5
         assert stats.faults == 0
         t0 = rt.sim_time_s()
-        wait_for(lambda: rt.sim_time_s() > t0 + 0.3, "sim time to go on")
+        wait_until(lambda: rt.sim_time_s() > t0 + 0.3, "sim time to go on")
 
 
 def test_a_goal_for_another_plant_is_refused() -> None:

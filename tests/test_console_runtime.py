@@ -7,6 +7,8 @@ import time
 import numpy as np
 import pytest
 
+from conftest import wait_until
+
 from console.runtime import Runtime
 from plant.simulator import SimulatedPlant
 
@@ -25,18 +27,9 @@ class SlowPlant:
         return getattr(self._sim, attr)
 
 
-def wait_for(predicate, what: str, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    pytest.fail(f"timed out waiting for {what}")
-
-
 def test_a_plant_slower_than_real_time_drops_its_backlog_and_stays_responsive() -> None:
     with Runtime("grub", controller="open-loop", plant_factory=SlowPlant, max_catch_up_steps=5) as rt:
-        wait_for(lambda: rt.snapshot().stats.overruns > 0, "an overrun")
+        wait_until(lambda: rt.snapshot().stats.overruns > 0, "an overrun")
         # Still responsive: a command is taken and held.
         u = rt.command
         u[0] = 80.0
@@ -71,7 +64,7 @@ def test_unknown_plant_leaves_the_old_one_running() -> None:
         snap = rt.snapshot()
         assert snap.plant == "grub" and snap.plant_serial == serial
         t0 = snap.measurement.t_s
-        wait_for(lambda: rt.snapshot().measurement.t_s > t0 + 0.05, "sim time to advance")
+        wait_until(lambda: rt.snapshot().measurement.t_s > t0 + 0.05, "sim time to advance")
 
 
 def test_payload_is_validated_and_applied() -> None:
@@ -87,7 +80,7 @@ def test_payload_is_validated_and_applied() -> None:
 def test_stop_ends_the_thread_and_freezes_sim_time() -> None:
     rt = Runtime("grub")
     rt.start()
-    wait_for(lambda: rt.snapshot().measurement.t_s > 0.05, "sim time to advance")
+    wait_until(lambda: rt.snapshot().measurement.t_s > 0.05, "sim time to advance")
     rt.stop()
     rt.stop()  # idempotent
     assert not rt.running
