@@ -8,7 +8,10 @@ string, naming the field, the element and the limit), and the simulation goes
 on as before; an open-loop command while a controller drives the plant gets
 409. Note that Python's JSON parser accepts ``NaN`` and ``Infinity`` literals
 in request bodies: every float field here refuses them (the gains are checked
-by their own schema, :mod:`controllers.gains`, which refuses them too).
+by their own schema, :mod:`controllers.gains`, which refuses them too; the
+adaptive gains by :class:`controllers.adaptive.AdaptiveGains`). A request for
+the adaptive controller's law while none runs gets 409; an unknown theta file
+404, a theta file of another plant or regressor 422 (theta untouched).
 """
 
 from __future__ import annotations
@@ -27,12 +30,21 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
+from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains
 from controllers.goals import GoalScript
+from plant import LB_KG
 from plant.interface import Fault
 
-from console.control import ControllerActiveError, all_gain_fields, weights_dict
+from console.control import (
+    AdaptiveInactiveError,
+    ControllerActiveError,
+    adaptive_gain_fields,
+    adaptive_gains_dict,
+    all_gain_fields,
+    weights_dict,
+)
 from console.goal import LiveGoal, build_sine, build_steps, parse_goal_text, resolve_joints
-from console.runtime import Runtime, Snapshot
+from console.runtime import Runtime, Snapshot, ThetaFile, ThetaNotFoundError
 
 __all__ = ["create_app"]
 
@@ -74,6 +86,23 @@ class StateResponse(BaseModel):
     q_goal_rad: list[float | None] = Field(description="the goal the controller follows now, rad")
     controller: str = Field(description='the control mode: "open-loop" or a controller name')
     step_time_us: float | None = Field(description="wall time of the last controller step, us (null in open loop)")
+    adaptive_law: str | None = Field(
+        None, description='the adaptive law that runs ("none", "mrac-mpc", ...); null without an adaptive controller'
+    )
+    q_ref_rad: list[float | None] | None = Field(
+        None,
+        description="the reference model's q_ref per joint (Eq 4.9; q_goal under a sine), rad; null when not adaptive",
+    )
+    omega_rad_s2: list[float | None] | None = Field(
+        None, description="Omega per adapted link (Eq 4.12), rad/s^2; null when not adaptive"
+    )
+    theta: list[list[float | None]] | None = Field(
+        None, description="every adapted parameter per adapted link: theta of each regressor element (Eq 4.11), "
+        "then the composite law's prediction-error weights (GET /api/theta names both); null when not adaptive"
+    )
+    inertia_kg_m2: float | None = Field(
+        None, description="the Grub's estimated inertia under ls-mpc, rls-mpc, mhe-mpc, kg m^2; null otherwise"
+    )
 
 
 class PlantResponse(BaseModel):
@@ -95,12 +124,14 @@ class PlantRequest(BaseModel):
 
 
 class PayloadRequest(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{"kg": 1.36}]})
-    kg: FiniteFloat = Field(description="true payload in kg; 0 detaches it")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"kg": 1.36}, {"lb": 1}]})
+    kg: FiniteFloat | None = Field(None, description="true payload in kg; 0 detaches it")
+    lb: FiniteFloat | None = Field(None, description="or the payload in pounds (the thesis's 0, 1, 2, 3 lb)")
 
 
 class PayloadResponse(BaseModel):
     payload_kg: float
+    payload_lb: float
 
 
 class CommandRequest(BaseModel):
@@ -115,8 +146,11 @@ class CommandResponse(BaseModel):
 
 
 class ControllerRequest(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{"name": "ct-mpc"}]})
-    name: str = Field(description='"open-loop", "ct-mpc", "fs-mpc", "ts-mpc" or "integrator"; see GET /api/controllers')
+    model_config = ConfigDict(json_schema_extra={"examples": [{"name": "ct-mpc"}, {"name": "mrac-mpc"}]})
+    name: str = Field(
+        description='"open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator", "mrac-mpc", "mrac-direct", '
+        '"composite-mpc" (and on the Grub "ls-mpc", "rls-mpc", "mhe-mpc"); see GET /api/controllers'
+    )
 
 
 class ControllerResponse(BaseModel):
@@ -150,6 +184,80 @@ GainsPatch = create_model(
         for name, description in all_gain_fields().items()
     },
 )
+
+
+# The body of PATCH /api/adaptive/gains, from the AdaptiveGains schema (controllers.adaptive).
+# The values are checked by that schema (after the shapes), so that the messages name the
+# field, the link and the element; unknown fields are refused there too.
+_ADAPTIVE_SHAPES = {
+    "link": "one value per adapted link, or one for all",
+    "element": "one list per adapted link with one value per regressor element (a number sets a whole link, "
+    "one number sets all)",
+    "scalar": "a number",
+}
+AdaptiveGainsPatch = create_model(
+    "AdaptiveGainsPatch",
+    __config__=ConfigDict(
+        extra="allow",
+        json_schema_extra={"examples": [{"alpha_ref": [2, 2, 3, 3]}, {"gamma": 100}, {"sigma": [0.1, 0.1, 1, 1]}]},
+    ),
+    **{
+        f.name: (Any, Field(None, description=f"{f.description}; {_ADAPTIVE_SHAPES[f.shape]}"))
+        for f in adaptive_gain_fields()
+    },
+)
+
+
+class LawRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"law": "composite-mpc"}]})
+    law: str = Field(description=f"one of {', '.join(ADAPTIVE_LAWS)}")
+
+
+class AdaptiveResponse(BaseModel):
+    mode: str = Field(description="the control mode asked for last")
+    adaptive: bool = Field(description="whether an adaptive mode is selected")
+    law: str | None = Field(description="the adaptive law asked for last (null when not adaptive)")
+    laws: list[str] = Field(description="the laws PUT /api/adaptive/law accepts")
+    joints: list[str] = Field(description="the adapted joints, one per link")
+    regressor: list[list[str]] = Field(description="the regressor elements per link (Eq 4.14, 4.15)")
+    reference_passthrough: bool | None = Field(
+        description="q_ref = q_goal (a sine goal) instead of the reference model (null before the first tick)"
+    )
+
+
+class ThetaLink(BaseModel):
+    link: int = Field(description="link number, from 1")
+    joint: str
+    elements: list[str] = Field(description="the regressor elements (Eq 4.14, 4.15)")
+    theta: list[float] = Field(description="theta of each element (Eq 4.11)")
+    composite_elements: list[str] = Field(description="the composite law's regressor elements (its own)")
+    theta_composite: list[float] = Field(description="the composite law's prediction-error weights")
+
+
+class ThetaFileInfo(BaseModel):
+    name: str = Field(description="what POST /api/theta/load takes")
+    plant: str | None
+    saved_at: str | None
+    law: str | None
+
+
+class ThetaResponse(BaseModel):
+    plant: str
+    mode: str = Field(description="the control mode asked for last")
+    law: str | None = Field(description="the adaptive law asked for last (null when not adaptive)")
+    links: list[ThetaLink]
+    files: list[ThetaFileInfo] = Field(description="the saved theta files, newest first (all plants)")
+    directory: str = Field(description="where theta files are saved")
+
+
+class ThetaNameRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"name": "theta_m0"}]})
+    name: str = Field(description="a saved file's name (GET /api/theta lists them)")
+
+
+class ThetaSaveRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"name": "theta_m0"}, {}]})
+    name: str | None = Field(None, description="file name (letters, digits, . _ -); default: the time now")
 
 
 class GoalRequest(BaseModel):
@@ -232,6 +340,8 @@ def _read_web_file(name: str) -> bytes:
 
 _REFUSED = {422: {"model": ErrorResponse, "description": "refused; the simulation goes on unchanged"}}
 _CONFLICT = {409: {"model": ErrorResponse, "description": "a controller drives the plant; select open-loop first"}}
+_NOT_ADAPTIVE = {409: {"model": ErrorResponse, "description": "no adaptive controller runs; select one first"}}
+_NO_FILE = {404: {"model": ErrorResponse, "description": "no saved theta file of that name"}}
 
 
 def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
@@ -274,6 +384,14 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
     @app.exception_handler(ControllerActiveError)
     async def _on_controller_active(_request: Request, err: ControllerActiveError) -> JSONResponse:
         return JSONResponse(status_code=409, content={"detail": str(err)})
+
+    @app.exception_handler(AdaptiveInactiveError)
+    async def _on_not_adaptive(_request: Request, err: AdaptiveInactiveError) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(err)})
+
+    @app.exception_handler(ThetaNotFoundError)
+    async def _on_no_theta_file(_request: Request, err: ThetaNotFoundError) -> JSONResponse:
+        return JSONResponse(status_code=404, content={"detail": str(err.args[0] if err.args else err)})
 
     # -- the operator page -----------------------------------------------
 
@@ -328,6 +446,11 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
             q_goal_rad=_floats(snap.q_goal_rad),
             controller=runtime.controller,
             step_time_us=snap.control.step_time_us,
+            adaptive_law=None if snap.adaptive is None else snap.adaptive.law,
+            q_ref_rad=None if snap.adaptive is None else _floats(snap.adaptive.q_ref_rad),
+            omega_rad_s2=None if snap.adaptive is None else _floats(snap.adaptive.omega_rad_s2),
+            theta=None if snap.adaptive is None else [_floats(t) for t in snap.adaptive.theta_per_link()],
+            inertia_kg_m2=snap.inertia_kg_m2,
         )
 
     @app.get("/api/plants", response_model=list[str], tags=["plant"])
@@ -350,8 +473,11 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
 
     @app.put("/api/payload", response_model=PayloadResponse, responses=_REFUSED, tags=["plant"])
     def set_payload(body: PayloadRequest) -> PayloadResponse:
-        """Attach a payload of ``kg`` (0 detaches it), up to the plant's maximum."""
-        return PayloadResponse(payload_kg=runtime.set_payload(body.kg))
+        """Attach a payload of ``kg`` or ``lb`` (0 detaches it), up to the plant's maximum, mid-run."""
+        if (body.kg is None) == (body.lb is None):
+            raise ValueError('give the payload as "kg" or as "lb" (one of them)')
+        kg = runtime.set_payload(body.kg) if body.kg is not None else runtime.set_payload_lb(body.lb)
+        return PayloadResponse(payload_kg=kg, payload_lb=kg / LB_KG)
 
     @app.put("/api/command", response_model=CommandResponse, responses={**_REFUSED, **_CONFLICT}, tags=["plant"])
     def set_command(body: CommandRequest) -> CommandResponse:
@@ -386,6 +512,57 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         """Change some gains (the others are kept); the controller uses them from its next tick."""
         patch = body.model_dump(exclude_unset=True)  # type: ignore[attr-defined]
         return weights_dict(runtime.patch_weights(patch))
+
+    # -- adaptation -------------------------------------------------------------
+
+    @app.get("/api/adaptive", response_model=AdaptiveResponse, tags=["adaptation"])
+    def adaptive() -> AdaptiveResponse:
+        """The adaptive law, the adapted joints and the regressor's elements."""
+        return _adaptive_response(runtime)
+
+    @app.put("/api/adaptive/law", response_model=AdaptiveResponse, responses={**_REFUSED, **_NOT_ADAPTIVE},
+             tags=["adaptation"])
+    def set_law(body: LawRequest) -> AdaptiveResponse:
+        """Switch the running adaptive controller's law live (theta kept): none, mrac-mpc (MRAC/MPC,
+        Eq 4.8-4.12), mrac-direct (Eq 4.13) or composite-mpc. The three but none are also modes."""
+        runtime.set_law(body.law)
+        return _adaptive_response(runtime)
+
+    @app.get("/api/adaptive/gains", response_model=AdaptiveGains, tags=["adaptation"])
+    def adaptive_gains() -> dict[str, Any]:
+        """The adaptive gains: alpha_ref per link, gamma and sigma per link and regressor element
+        (Eq 4.9, 4.11), the deadband and the composite law's settings."""
+        return adaptive_gains_dict(runtime.adaptive_gains)
+
+    @app.patch("/api/adaptive/gains", response_model=AdaptiveGains, responses=_REFUSED, tags=["adaptation"])
+    def patch_adaptive_gains(body: AdaptiveGainsPatch) -> dict[str, Any]:  # type: ignore[valid-type]
+        """Change some adaptive gains (the others are kept); the controller uses them from its next tick."""
+        patch = body.model_dump(exclude_unset=True)  # type: ignore[attr-defined]
+        return adaptive_gains_dict(runtime.patch_adaptive_gains(patch))
+
+    @app.get("/api/theta", response_model=ThetaResponse, tags=["adaptation"])
+    def theta() -> ThetaResponse:
+        """theta per link with the regressor's element names, and the saved theta files."""
+        return _theta_response(runtime)
+
+    @app.post("/api/theta/save", response_model=ThetaFileInfo, responses=_REFUSED, tags=["adaptation"])
+    def save_theta(body: ThetaSaveRequest | None = None) -> ThetaFileInfo:
+        """Save theta to ``<theta dir>/<name>.json`` (default name: the time now); a file of that name is replaced."""
+        return _theta_file(runtime.save_theta(body.name if body is not None else None))
+
+    @app.post("/api/theta/load", response_model=ThetaResponse, responses={**_REFUSED, **_NO_FILE},
+              tags=["adaptation"])
+    def load_theta(body: ThetaNameRequest) -> ThetaResponse:
+        """Load a saved theta file (a name from GET /api/theta); one of another plant, other joints
+        or another regressor is refused and theta is left as it was."""
+        runtime.load_theta(body.name)
+        return _theta_response(runtime)
+
+    @app.post("/api/theta/reset", response_model=ThetaResponse, tags=["adaptation"])
+    def reset_theta() -> ThetaResponse:
+        """theta (and the composite law's part) back to zero."""
+        runtime.reset_theta()
+        return _theta_response(runtime)
 
     @app.get("/api/goal", response_model=GoalResponse, tags=["control"])
     def goal() -> GoalResponse:
@@ -431,6 +608,46 @@ def _controller_response(runtime: Runtime) -> ControllerResponse:
         faults=stats.faults,
         clamped_commands=stats.clamped_commands,
         last_fault=stats.last_fault,
+    )
+
+
+def _adaptive_response(runtime: Runtime) -> AdaptiveResponse:
+    layout = runtime.adaptive_layout()
+    status = runtime.snapshot().adaptive
+    return AdaptiveResponse(
+        mode=runtime.controller,
+        adaptive=runtime.adaptive,
+        law=runtime.law,
+        laws=list(ADAPTIVE_LAWS),
+        joints=list(runtime.adaptive_links()),
+        regressor=[list(link) for link in layout],
+        reference_passthrough=None if status is None else status.reference_passthrough,
+    )
+
+
+def _theta_file(f: ThetaFile) -> ThetaFileInfo:
+    return ThetaFileInfo(name=f.name, plant=f.plant, saved_at=f.saved_at, law=f.law)
+
+
+def _theta_response(runtime: Runtime) -> ThetaResponse:
+    state = runtime.theta()
+    joints, layout = state["joints"], state["regressor"]
+    composite = state.get("composite") or {}
+    pe_layout, pe_theta = composite.get("regressor", []), composite.get("theta_pe", [])
+    links = []
+    for i, (joint, elements, values) in enumerate(zip(joints, layout, state["theta"])):
+        links.append(ThetaLink(
+            link=i + 1, joint=joint, elements=list(elements), theta=[float(v) for v in values],
+            composite_elements=list(pe_layout[i]) if i < len(pe_layout) else [],
+            theta_composite=[float(v) for v in pe_theta[i]] if i < len(pe_theta) else [],
+        ))
+    return ThetaResponse(
+        plant=runtime.plant,
+        mode=runtime.controller,
+        law=runtime.law,
+        links=links,
+        files=[_theta_file(f) for f in runtime.theta_files()],
+        directory=str(runtime.theta_dir),
     )
 
 

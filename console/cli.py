@@ -25,7 +25,10 @@ __all__ = ["main", "build_parser"]
 
 PLANT_CHOICES = ("grub", "king-louie", "baxter")  # plant.PLANT_NAMES, without importing numpy yet
 # console.control.CONTROL_MODES, without importing numpy yet (a test checks they agree)
-CONTROLLER_CHOICES = ("open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator")
+CONTROLLER_CHOICES = (
+    "open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator", "mrac-mpc", "mrac-direct", "composite-mpc",
+    "ls-mpc", "rls-mpc", "mhe-mpc",
+)
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:

@@ -23,11 +23,28 @@ A command outside the input limits is clipped and counted.
 
 Control rates and horizons (thesis): the pneumatic arms at 300 Hz with
 T_c = 35 (0.117 s), Baxter at 200 Hz with T_c = 20 (0.095 s).
+
+Adaptation (thesis Sec 4.2, :mod:`controllers.adaptive`). The modes
+``mrac-mpc``, ``mrac-direct`` and ``composite-mpc`` run one
+:class:`~controllers.adaptive.AdaptiveMPC` (on CT-MPC) per plant, built the
+first time it is needed and kept while the plant is the same: selecting
+another adaptive mode, or another law (``none`` too) with
+:meth:`ClosedLoop.request_law`, only switches its law at the start of the
+next loop iteration (``set_law``), so theta is kept; leaving for another mode
+and coming back finds theta as it was, and a plant reset keeps it too (as
+``AdaptiveMPC.reset`` does). Its gains, its theta (save, load, reset) and its
+state are handed to the loop thread like everything else
+(:meth:`ClosedLoop.call_in_loop`): only the loop thread touches it. Under a
+sine goal its reference model is passed through (``q_ref = q_goal``, as the
+thesis does for sines); under steps it is Eq 4.9's. The Grub's inertia
+estimators (``ls-mpc``, ``rls-mpc``, ``mhe-mpc``, Eq 4.1-4.7) are offered on
+the Grub only (:func:`control_modes`).
 """
 
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import logging
 import math
 import threading
@@ -39,7 +56,10 @@ from typing import Any, Protocol
 import numpy as np
 from pydantic import ValidationError
 
+from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains, AdaptiveMPC
 from controllers.gains import ImpedanceMPCWeights, MPCWeights, PressureMPCWeights, default_weights
+from controllers.goals import SineTrajectory
+from controllers.inertia import EstimatingMPC
 from controllers.registry import make_controller
 from plant.impedance import ImpedanceArm
 from plant.interface import InputKind, Measurement, PlantInfo
@@ -51,8 +71,18 @@ __all__ = [
     "OPEN_LOOP",
     "DEFAULT_MODE",
     "CONTROL_MODES",
+    "ADAPTIVE_MODES",
+    "GRUB_ONLY_MODES",
+    "control_modes",
+    "mode_for_plant",
     "UnknownControllerError",
     "ControllerActiveError",
+    "AdaptiveInactiveError",
+    "AdaptiveStatus",
+    "AdaptiveGainField",
+    "adaptive_gain_fields",
+    "adaptive_gains_dict",
+    "patch_adaptive_gains",
     "ControlSpec",
     "control_spec",
     "Controller",
@@ -74,8 +104,15 @@ OPEN_LOOP = "open-loop"
 """The mode without a controller: the operator's slider pressures or q_des are held."""
 DEFAULT_MODE = "ct-mpc"
 """The mode the console starts in."""
-CONTROL_MODES: tuple[str, ...] = (OPEN_LOOP, "ct-mpc", "fs-mpc", "ts-mpc", "integrator")
-"""The modes the live console offers (controller names of DESIGN.md, plus open-loop)."""
+ADAPTIVE_MODES: tuple[str, ...] = ("mrac-mpc", "mrac-direct", "composite-mpc")
+"""The adaptive modes (thesis Sec 4.2; on CT-MPC, on every plant); each is also the name of its law."""
+GRUB_ONLY_MODES: tuple[str, ...] = ("ls-mpc", "rls-mpc", "mhe-mpc")
+"""CT-MPC with the Grub's inertia estimated online (Eq 4.1-4.7): a 1-DoF regression, the Grub only."""
+CONTROL_MODES: tuple[str, ...] = (
+    (OPEN_LOOP, "ct-mpc", "fs-mpc", "ts-mpc", "integrator") + ADAPTIVE_MODES + GRUB_ONLY_MODES
+)
+"""Every mode the live console knows (controller names of DESIGN.md, plus open-loop); a plant
+offers :func:`control_modes` of them."""
 
 # Repeated faults are logged at most this often (a broken controller at 300 Hz would flood the log).
 _FAULT_LOG_PERIOD_S = 5.0
@@ -91,11 +128,35 @@ class ControllerActiveError(RuntimeError):
     """An open-loop command while a controller drives the plant."""
 
 
-def validate_mode(name: str) -> str:
-    """``name`` if it is one of :data:`CONTROL_MODES`, else :class:`UnknownControllerError`."""
-    if name not in CONTROL_MODES:
-        raise UnknownControllerError(f"unknown controller {name!r}; known controllers: {', '.join(CONTROL_MODES)}")
-    return name
+class AdaptiveInactiveError(RuntimeError):
+    """A request for the running adaptive controller while none runs."""
+
+
+def control_modes(plant: str | None = None) -> tuple[str, ...]:
+    """The modes offered on ``plant`` (all of :data:`CONTROL_MODES` for the Grub or None;
+    the others lack the Grub's inertia estimators)."""
+    if plant is None or plant == "grub":
+        return CONTROL_MODES
+    return tuple(m for m in CONTROL_MODES if m not in GRUB_ONLY_MODES)
+
+
+def validate_mode(name: str, plant: str | None = None) -> str:
+    """``name`` if ``plant`` offers it (:func:`control_modes`), else :class:`UnknownControllerError`."""
+    modes = control_modes(plant)
+    if name in modes:
+        return name
+    if name in GRUB_ONLY_MODES:
+        raise UnknownControllerError(
+            f"{name} estimates the Grub's inertia (a 1-DoF regression, Eq 4.1-4.7) and runs on grub only; "
+            f"{plant}'s controllers: {', '.join(modes)}"
+        )
+    raise UnknownControllerError(f"unknown controller {name!r}; known controllers: {', '.join(modes)}")
+
+
+def mode_for_plant(name: str, plant: str) -> str:
+    """``name`` if ``plant`` offers it, else the MPC underneath it (``ct-mpc``): what a plant
+    switch keeps."""
+    return name if name in control_modes(plant) else DEFAULT_MODE
 
 
 @dataclass(frozen=True)
@@ -260,6 +321,170 @@ def patch_weights(current: MPCWeights, patch: Mapping[str, object], joint_names:
         raise ValueError("; ".join(_gain_error(e, joint_names) for e in err.errors())) from None
 
 
+# -- adaptive gains ----------------------------------------------------------------
+
+# Shapes of the AdaptiveGains fields: one value per adapted link, one per link and
+# regressor element, or one number.
+_PER_LINK = ("alpha_ref",)
+_PER_ELEMENT = ("gamma", "sigma")
+# Slider ranges of the scalar adaptive gains (their schema gives none): min, max, step.
+_SCALAR_SLIDERS = {
+    "deadband_deg": (0.0, 5.0, 0.05),
+    "forgetting": (0.95, 1.0, 0.001),
+    "covariance": (0.1, 100.0, 0.1),
+    "prediction_deadband_rad_s2": (0.0, 5.0, 0.05),
+}
+
+
+@dataclass(frozen=True)
+class AdaptiveGainField:
+    """One field of :class:`~controllers.adaptive.AdaptiveGains` with its slider range.
+
+    ``shape`` is "link" (one value per adapted link), "element" (one per link and
+    regressor element) or "scalar"."""
+
+    name: str
+    description: str
+    shape: str
+    slider_min: float
+    slider_max: float
+    slider_step: float
+
+
+def adaptive_gain_fields() -> tuple[AdaptiveGainField, ...]:
+    """The adaptive gains in declaration order, read from the pydantic schema."""
+    out = []
+    for name, field in AdaptiveGains.model_fields.items():
+        extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
+        lo, hi, step = _SCALAR_SLIDERS.get(name, (0.0, 1.0, 0.01))
+        shape = "link" if name in _PER_LINK else "element" if name in _PER_ELEMENT else "scalar"
+        out.append(
+            AdaptiveGainField(
+                name=name,
+                description=field.description or name,
+                shape=shape,
+                slider_min=float(extra.get("slider_min", lo)),
+                slider_max=float(extra.get("slider_max", hi)),
+                slider_step=float(extra.get("slider_step", step)),
+            )
+        )
+    return tuple(out)
+
+
+def adaptive_gains_dict(gains: AdaptiveGains) -> dict[str, Any]:
+    """What GET /api/adaptive/gains answers: lists (per link, per element) and numbers."""
+    return gains.model_dump(mode="json")
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _adaptive_where(loc: tuple, links: tuple[str, ...], layout: tuple[tuple[str, ...], ...]) -> str:
+    if not loc:
+        return "adaptive gains"
+    field = str(loc[0])
+    where = field
+    if len(loc) > 1 and isinstance(loc[1], int):
+        i = loc[1]
+        link = f"link {i + 1} {links[i]}" if 0 <= i < len(links) else f"link {i + 1}"
+        where += f"[{i}]"
+        if len(loc) > 2 and isinstance(loc[2], int):
+            j = loc[2]
+            where += f"[{j}]"
+            element = layout[i][j] if 0 <= i < len(layout) and 0 <= j < len(layout[i]) else None
+            link += f", element {element}" if element else ""
+        where += f" ({link})"
+    return where
+
+
+def _adaptive_error(err: dict, links: tuple[str, ...], layout: tuple[tuple[str, ...], ...]) -> str:
+    where = _adaptive_where(tuple(err.get("loc", ())), links, layout)
+    kind = err.get("type")
+    ctx = err.get("ctx") or {}
+    if kind == "finite_number":
+        what = "must be a finite number (NaN and infinity are refused)"
+    elif kind in ("greater_than_equal", "greater_than", "less_than_equal", "less_than"):
+        op = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=", "less_than": "<"}[kind]
+        key = {"greater_than_equal": "ge", "greater_than": "gt", "less_than_equal": "le", "less_than": "lt"}[kind]
+        what = f"must be {op} {float(ctx.get(key, 0.0)):g}"
+    else:
+        what = str(err.get("msg", "invalid"))
+    value = err.get("input")
+    shown = f" = {value!r}" if _is_number(value) else ""
+    return f"{where}{shown}: {what}"
+
+
+def patch_adaptive_gains(
+    current: AdaptiveGains,
+    patch: Mapping[str, object],
+    links: tuple[str, ...],
+    layout: tuple[tuple[str, ...], ...],
+) -> AdaptiveGains:
+    """``current`` with the gains in ``patch`` replaced, validated by :class:`AdaptiveGains`.
+
+    Args:
+        current: the gains now.
+        patch: field -> value. ``alpha_ref``: one number per adapted link (or one for
+            all); ``gamma``, ``sigma``: one list per link with one number per
+            regressor element (a number for a link sets its every element; one
+            number sets them all); the others: a number.
+        links: the adapted joints' names, for the messages.
+        layout: the regressor elements per link (the shapes).
+
+    Raises:
+        ValueError: an unknown field, a wrong shape, or a NaN, infinite, negative or
+            out-of-range value; the message names the field, the link and the
+            element, e.g. ``gamma[2][0] (link 3 kl_elbow, element a[1,5]) = -1.0: must be >= 0``.
+    """
+    known = list(AdaptiveGains.model_fields)
+    n = len(layout)
+    merged: dict[str, object] = current.model_dump()
+    for name, value in patch.items():
+        if name not in AdaptiveGains.model_fields:
+            raise ValueError(f"unknown adaptive gain {name!r}; the adaptive gains are {', '.join(known)}")
+        if value is None:
+            continue
+        if name in _PER_LINK:
+            if _is_number(value):
+                value = [value] * n
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"{name} must be a list of {n} numbers (one per adapted link), got {value!r}")
+            if len(value) != n:
+                raise ValueError(f"{name} has {len(value)} values; the adaptive controller adapts {n} links "
+                                 f"({', '.join(links)})")
+        elif name in _PER_ELEMENT:
+            if _is_number(value):
+                value = [value] * n
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"{name} must be one list per adapted link ({n}), got {value!r}")
+            if len(value) != n:
+                raise ValueError(f"{name} has {len(value)} lists; the adaptive controller adapts {n} links "
+                                 f"({', '.join(links)}), one list per link")
+            rows = []
+            for i, row in enumerate(value):
+                size = len(layout[i])
+                if _is_number(row):
+                    row = [row] * size
+                if not isinstance(row, (list, tuple)):
+                    raise ValueError(f"{name}[{i}] (link {i + 1} {links[i]}) must be a list of {size} numbers, "
+                                     f"got {row!r}")
+                if len(row) != size:
+                    raise ValueError(
+                        f"{name}[{i}] (link {i + 1} {links[i]}) has {len(row)} values; the regressor of "
+                        f"link {i + 1} has {size} elements ({', '.join(layout[i])})"
+                    )
+                rows.append(tuple(row))
+            value = tuple(rows)
+        elif not _is_number(value):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        merged[name] = value
+    try:
+        return AdaptiveGains(**merged)
+    except ValidationError as err:
+        raise ValueError("; ".join(_adaptive_error(e, links, layout) for e in err.errors())) from None
+
+
 # -- statistics ----------------------------------------------------------------------
 
 
@@ -299,10 +524,46 @@ class ControlStats:
 
 
 @dataclass(frozen=True)
+class AdaptiveStatus:
+    """What the running adaptive controller did in its last tick (thesis Eq 4.8-4.12).
+
+    Attributes:
+        law: the law it runs ("none", "mrac-mpc", "mrac-direct", "composite-mpc").
+        joints: the adapted joints (0-based).
+        layout: the regressor's elements per adapted link.
+        q_ref_rad: the reference model's q_ref per joint (NaN for a joint not adapted).
+        q_err_rad: q_ref - q per adapted link (Eq 4.10).
+        omega_rad_s2: Omega per adapted link (Eq 4.12).
+        theta: the weights Omega is made of, flat in the regressor's layout.
+        adapting: per adapted link, whether |q_err| is outside the deadband.
+        reference_passthrough: q_ref = q_goal (a sine goal) instead of Eq 4.9.
+    """
+
+    law: str
+    joints: tuple[int, ...]
+    layout: tuple[tuple[str, ...], ...]
+    q_ref_rad: np.ndarray
+    q_err_rad: np.ndarray
+    omega_rad_s2: np.ndarray
+    theta: np.ndarray
+    adapting: np.ndarray
+    reference_passthrough: bool
+
+    def theta_per_link(self) -> list[np.ndarray]:
+        """theta split by link (the elements of :attr:`layout`)."""
+        out, start = [], 0
+        for link in self.layout:
+            out.append(self.theta[start : start + len(link)])
+            start += len(link)
+        return out
+
+
+@dataclass(frozen=True)
 class _PendingController:
     name: str
     controller: Controller | None
-    built_with: MPCWeights
+    built_with: MPCWeights | None
+    law: str | None = None  # the adaptive law to set (adaptive controllers only)
 
 
 class ClosedLoop:
@@ -318,6 +579,9 @@ class ClosedLoop:
         weights: initial weights (default: the thesis's, :func:`default_weights`).
         spec: rate and horizon (default: :func:`control_spec`).
         clock: wall clock in seconds (monotonic).
+        adaptive: the plant's adaptive controller to keep (with its theta), e.g. across
+            a plant reset; default: built the first time it is needed.
+        adaptive_gains: the adaptive gains asked for last (default: the controller's).
     """
 
     def __init__(
@@ -331,8 +595,10 @@ class ClosedLoop:
         weights: MPCWeights | None = None,
         spec: ControlSpec | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        adaptive: AdaptiveMPC | None = None,
+        adaptive_gains: AdaptiveGains | None = None,
     ) -> None:
-        validate_mode(mode)
+        validate_mode(mode, info.name)
         self.info = info
         self.spec = spec or control_spec(info)
         self._model = model
@@ -351,10 +617,31 @@ class ClosedLoop:
         self._pending_controller: _PendingController | None = None
         self._pending_weights: MPCWeights | None = None
         self._pending_goal: LiveGoal | None = None
+        self._actions: list[tuple[Callable[[], Any], concurrent.futures.Future]] = []
+        # The plant's adaptive controller, kept across modes (built at most once, see the module docstring).
+        self._build_lock = threading.Lock()
+        self._adaptive: AdaptiveMPC | None = adaptive
+        self._adaptive_gains: AdaptiveGains | None = adaptive_gains or (adaptive.gains if adaptive else None)
+        self._law: str | None = None  # the adaptive law asked for last (None: no adaptive mode)
         # Loop-thread state.
         self._active_mode = mode
-        self._controller = self._build(mode, initial)
+        if mode in ADAPTIVE_MODES and adaptive is not None:
+            self._controller: Controller | None = adaptive  # kept as it was: the loop gives it the weights
+            self._pending_weights = initial
+            if self._adaptive_gains is not adaptive.gains:
+                gains = self._adaptive_gains
+                self._actions.append((lambda: adaptive.set_gains(gains), concurrent.futures.Future()))
+            self._law = adaptive.law
+        else:
+            self._controller = self._build(mode, initial)
+            if mode in ADAPTIVE_MODES and isinstance(self._controller, AdaptiveMPC):
+                self._adaptive = self._controller
+                self._adaptive_gains = self._controller.gains
+                self._law = mode
         self._active_weights = initial
+        self._telemetry: Any = None  # the adaptive controller's AdaptiveTelemetry after its last tick
+        self._estimate_kg_m2: float | None = None  # an inertia estimator's estimate after its last tick
+        self._sync_reference = True  # tell the adaptive controller whether the goal is a sine
         self._goal = LiveGoal.hold(np.zeros(info.n_joints))
         self._needs_reset = True
         self._tick = 0
@@ -405,6 +692,52 @@ class ClosedLoop:
         """The goal the loop follows at sim time ``t_s``, rad (loop thread)."""
         return self._goal.q_goal(t_s)
 
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """The modes this plant offers (:func:`control_modes`)."""
+        return control_modes(self.info.name)
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether the mode asked for last is adaptive (an :class:`AdaptiveMPC` drives the plant)."""
+        return self._mode in ADAPTIVE_MODES
+
+    @property
+    def law(self) -> str | None:
+        """The adaptive law asked for last (None unless an adaptive mode is selected)."""
+        return self._law if self.adaptive else None
+
+    def adaptive_status(self) -> AdaptiveStatus | None:
+        """The running adaptive controller's last tick (None unless one runs and has ticked)."""
+        controller, telemetry = self._controller, self._telemetry
+        if telemetry is None or not isinstance(controller, AdaptiveMPC):
+            return None
+        q_ref = np.full(self.info.n_joints, np.nan)
+        joints = tuple(controller.joints)
+        q_ref[list(joints)] = telemetry.q_ref_rad
+        return AdaptiveStatus(
+            law=controller.law,
+            joints=joints,
+            layout=controller.parameter_layout(),
+            q_ref_rad=q_ref,
+            q_err_rad=np.array(telemetry.q_err_rad, dtype=float),
+            omega_rad_s2=np.array(telemetry.omega_rad_s2, dtype=float),
+            theta=np.array(telemetry.theta, dtype=float),
+            adapting=np.array(telemetry.adapting, dtype=bool),
+            reference_passthrough=bool(controller.reference_passthrough),
+        )
+
+    def inertia_estimate_kg_m2(self) -> float | None:
+        """An inertia estimator's estimate after its last tick (None under other controllers)."""
+        return self._estimate_kg_m2
+
+    def theta_now(self) -> np.ndarray | None:
+        """The kept adaptive controller's parameters (theta, then the composite law's
+        theta_pe, per link: ``AdaptiveMPC.parameter_layout``), flat; loop thread only
+        (for the history). None before it is built."""
+        adaptive = self._adaptive
+        return None if adaptive is None else adaptive.parameters()
+
     def stats(self) -> ControlStats:
         """A consistent copy of the tick statistics."""
         now = self._clock()
@@ -443,13 +776,116 @@ class ClosedLoop:
         Raises:
             UnknownControllerError: not one of :data:`CONTROL_MODES`.
         """
-        validate_mode(name)
+        validate_mode(name, self.info.name)
         with self._lock:
             weights = self._weights
+        if name in ADAPTIVE_MODES:
+            with self._build_lock:
+                controller = self._adaptive if self._adaptive is not None else self._build(name, weights)
+                if isinstance(controller, AdaptiveMPC) and self._adaptive is None:
+                    self._adaptive = controller
+                    self._adaptive_gains = controller.gains
+            built_with = getattr(controller, "weights", None)
+            with self._lock:
+                self._mode = name
+                self._law = name
+                self._pending_controller = _PendingController(name, controller, built_with, law=name)
+            return
         controller = self._build(name, weights)
         with self._lock:
             self._mode = name
+            self._law = None
             self._pending_controller = _PendingController(name, controller, weights)
+
+    def request_law(self, law: str) -> None:
+        """Switch the running adaptive controller's law (theta kept), from the next loop iteration.
+
+        A law that is also a mode (``mrac-mpc``, ``mrac-direct``, ``composite-mpc``) selects
+        that mode; ``none`` keeps the mode and runs plain CT-MPC on the same controller.
+
+        Raises:
+            ValueError: an unknown law. AdaptiveInactiveError: no adaptive mode is selected.
+        """
+        if law not in ADAPTIVE_LAWS:
+            raise ValueError(f"unknown adaptive law {law!r}; choose one of {', '.join(ADAPTIVE_LAWS)}")
+        with self._lock:
+            mode = self._mode
+        if mode not in ADAPTIVE_MODES:
+            raise AdaptiveInactiveError(
+                f"no adaptive controller runs ({mode}); select {', '.join(ADAPTIVE_MODES)} first "
+                "(its law is then switched live)"
+            )
+        if law in ADAPTIVE_MODES:
+            self.request_mode(law)
+            return
+        with self._lock:
+            adaptive = self._adaptive
+            if adaptive is None:
+                raise AdaptiveInactiveError(f"{mode} on {self.info.name} has no adaptive law to switch")
+            self._law = law
+            self._pending_controller = _PendingController(mode, adaptive, adaptive.weights, law=law)
+
+    def adaptive_controller(self) -> AdaptiveMPC:
+        """The plant's adaptive controller (built now, in the caller's thread, if it is not yet).
+
+        Only its fixed parts (regressor layout, joints, model) may be read outside the
+        loop thread; change it through :meth:`call_in_loop` or the requests.
+
+        Raises:
+            AdaptiveInactiveError: the controller factory builds no :class:`AdaptiveMPC`.
+        """
+        with self._build_lock:
+            if self._adaptive is None:
+                with self._lock:
+                    weights = self._weights
+                controller = self._factory(ADAPTIVE_MODES[0], self._model, self.spec, weights)
+                if not isinstance(controller, AdaptiveMPC):
+                    raise AdaptiveInactiveError(f"{self.info.name} has no adaptive controller")
+                self._adaptive = controller
+                self._adaptive_gains = controller.gains
+            return self._adaptive
+
+    @property
+    def adaptive_gains(self) -> AdaptiveGains:
+        """The adaptive gains asked for last (builds the adaptive controller if need be)."""
+        self.adaptive_controller()
+        assert self._adaptive_gains is not None
+        return self._adaptive_gains
+
+    def request_adaptive_gains(self, gains: AdaptiveGains) -> None:
+        """Hand ``gains`` to the adaptive controller; it uses them from its next tick.
+
+        Raises:
+            ValueError: gains for another regressor layout.
+        """
+        adaptive = self.adaptive_controller()
+        sizes = [len(link) for link in adaptive.regressor.layout]
+        if list(gains.shape()) != sizes:
+            raise ValueError(f"adaptive gains for regressor sizes {list(gains.shape())}; "
+                             f"{self.info.name}'s regressor has {sizes}")
+        with self._lock:
+            self._adaptive_gains = gains
+            self._actions.append((lambda: adaptive.set_gains(gains), concurrent.futures.Future()))
+
+    def call_in_loop(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
+        """Run ``fn`` in the loop thread at the start of its next iteration (between two
+        ticks); its result or exception lands in the returned future."""
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        with self._lock:
+            self._actions.append((fn, future))
+        return future
+
+    def run_actions(self) -> None:
+        """Run what :meth:`call_in_loop` queued (loop thread, or any thread while no loop runs)."""
+        with self._lock:
+            actions, self._actions = self._actions, []
+        for fn, future in actions:
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn())
+            except Exception as err:  # noqa: BLE001 - handed to the caller
+                future.set_exception(err)
 
     def request_weights(self, weights: MPCWeights) -> None:
         """Hand ``weights`` to the loop; the controller gets them at the start of its next tick.
@@ -482,7 +918,7 @@ class ClosedLoop:
         x = self._model.rest_state()
         u = self._model.rest_input()
         q_goal = np.zeros(self.info.n_joints)
-        for name in CONTROL_MODES:
+        for name in self.modes:
             if name == OPEN_LOOP:
                 continue
             try:
@@ -493,10 +929,12 @@ class ClosedLoop:
                 logger.debug("warm-up of %s on %s failed", name, self.info.name, exc_info=True)
 
     def restarted(self, rest_input: np.ndarray) -> ClosedLoop:
-        """A fresh loop for the same plant after a reset: same mode and weights, goal held at zero."""
+        """A fresh loop for the same plant after a reset: same mode and weights, goal held at zero;
+        the adaptive controller (and its theta) is kept."""
         return ClosedLoop(
             self.info, self._model, self._mode, rest_input=rest_input, factory=self._factory,
             weights=self._weights, spec=self.spec, clock=self._clock,
+            adaptive=self._adaptive, adaptive_gains=self._adaptive_gains,
         )
 
     # ------------------------------------------------------------------ the loop thread
@@ -514,20 +952,39 @@ class ClosedLoop:
             pending_goal, self._pending_goal = self._pending_goal, None
             latest_weights = self._weights
         if pending_ctl is not None:
-            self._controller = pending_ctl.controller
-            self._needs_reset = True
-            with self._lock:
-                self._active_mode = pending_ctl.name
-                self._reset_stats()
+            same = pending_ctl.controller is not None and pending_ctl.controller is self._controller
+            if not same:
+                self._telemetry = None
+                self._estimate_kg_m2 = None
+                self._controller = pending_ctl.controller
+                self._needs_reset = True
+                self._sync_reference = True
+            if pending_ctl.law is not None and isinstance(self._controller, AdaptiveMPC):
+                try:
+                    self._controller.set_law(pending_ctl.law)  # theta kept
+                except Exception as err:  # noqa: BLE001
+                    self._record_fault(f"set_law failed: {type(err).__name__}: {err}", err)
+            if not same or pending_ctl.name != self._active_mode:
+                with self._lock:
+                    self._active_mode = pending_ctl.name
+                    self._reset_stats()
             if pending_ctl.built_with is not latest_weights:
                 pending_weights = latest_weights
             elif pending_weights is None:
                 self._active_weights = latest_weights
-            logger.info("controller: %s on %s", pending_ctl.name, self.info.name)
+            logger.info("controller: %s on %s (law %s)", pending_ctl.name, self.info.name, pending_ctl.law)
         if pending_weights is not None:
             self._swap_weights(pending_weights)
         if pending_goal is not None:
             self._goal = pending_goal
+            self._sync_reference = True
+        if self._sync_reference:
+            self._sync_reference = False
+            if isinstance(self._controller, AdaptiveMPC):
+                # thesis: q_ref = q_goal for sine goals; Eq 4.9's reference model for steps
+                self._controller.reference_passthrough = isinstance(self._goal.script, SineTrajectory)
+        if self._actions:
+            self.run_actions()
         if self._needs_reset and self._controller is not None:
             self._needs_reset = False
             try:
@@ -572,6 +1029,10 @@ class ClosedLoop:
             if not np.all(np.isfinite(u)):
                 bad = [self.info.input_names[i] for i in np.flatnonzero(~np.isfinite(u))]
                 raise ValueError(f"non-finite command for {', '.join(bad)}")
+            if isinstance(controller, AdaptiveMPC):
+                self._telemetry = controller.telemetry  # a new object every step: safe to hand out
+            elif isinstance(controller, EstimatingMPC):
+                self._estimate_kg_m2 = float(controller.estimate_kg_m2)
         except Exception as err:  # noqa: BLE001 - a controller must never kill the loop
             fault, error = f"{type(err).__name__}: {err}", err
             u = self._safe_command(u_held)

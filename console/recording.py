@@ -6,6 +6,8 @@ plant time. Entities (angles in degrees for people, as the plots):
 
     plant/q_deg, plant/qd_deg_s, plant/p_plus_kpa, plant/p_minus_kpa
     goal/q_deg, command/u, controller/step_time_us, controller/fallbacks
+    adaptive/q_ref_deg, adaptive/omega_rad_s2, adaptive/theta (adaptive runs)
+    estimator/inertia_kg_m2 (runs that estimate the Grub's inertia)
     meta/run (a text document describing the run, static)
 
 Vector entities carry one series per joint, named by ``SeriesLines``.
@@ -37,6 +39,10 @@ class RunArrays:
     step_time_s: np.ndarray  # (N,): controller time per tick (linearize + build + solve)
     qp_time_s: np.ndarray  # (N,): the QP solver's own time per tick
     fallbacks: np.ndarray  # (N,): problems that fell back to the previous plan
+    q_ref_rad: np.ndarray | None = None  # (N, controlled links): adaptive reference model (Eq 4.9)
+    omega_rad_s2: np.ndarray | None = None  # (N, controlled links): Omega (Eq 4.12)
+    theta: np.ndarray | None = None  # (N, regressor size): the weights Omega is made of
+    inertia_kg_m2: np.ndarray | None = None  # (N,): the estimated inertia in the MPC model
 
 
 def _series(rec: rr.RecordingStream, path: str, t_s: np.ndarray, values: np.ndarray, names: list[str]) -> None:
@@ -48,9 +54,16 @@ def _series(rec: rr.RecordingStream, path: str, t_s: np.ndarray, values: np.ndar
 
 
 def write_run_recording(
-    path: Path, run: RunArrays, joint_names: tuple[str, ...], input_names: tuple[str, ...], meta: dict
+    path: Path,
+    run: RunArrays,
+    joint_names: tuple[str, ...],
+    input_names: tuple[str, ...],
+    meta: dict,
+    adapted_links: tuple[str, ...] = (),
+    theta_names: tuple[str, ...] = (),
 ) -> Path:
-    """Write ``run`` to ``path`` (.rrd) and return the path."""
+    """Write ``run`` to ``path`` (.rrd) and return the path; ``adapted_links``
+    and ``theta_names`` name the adaptive series' columns."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(application_id="softarm", recording_id=f"{meta.get('experiment', 'run')}-{path.stem}")
     rec.save(str(path))
@@ -66,6 +79,12 @@ def write_run_recording(
     _series(rec, "controller/step_time_us", t, run.step_time_s * 1e6, ["step"])
     _series(rec, "controller/qp_time_us", t, run.qp_time_s * 1e6, ["qp"])
     _series(rec, "controller/fallbacks", t, run.fallbacks.astype(float), ["fallbacks"])
+    if run.q_ref_rad is not None:
+        _series(rec, "adaptive/q_ref_deg", t, np.rad2deg(run.q_ref_rad), list(adapted_links))
+        _series(rec, "adaptive/omega_rad_s2", t, run.omega_rad_s2, list(adapted_links))
+        _series(rec, "adaptive/theta", t, run.theta, list(theta_names))
+    if run.inertia_kg_m2 is not None:
+        _series(rec, "estimator/inertia_kg_m2", t, run.inertia_kg_m2, ["I"])
     rec.flush()
     rec.disconnect()
     return path

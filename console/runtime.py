@@ -19,6 +19,12 @@ time has passed runs at once on the current measurement; when the loop is more
 than a period late the overdue ticks but the latest are skipped (and counted).
 Either way the physics stays in real time.
 
+Adaptation: the adaptive controller's law, gains and theta (save, load, reset)
+are changed through the same hand-over (:meth:`ClosedLoop.call_in_loop`); theta
+files are read and written in the caller's thread, in ``theta_dir``
+(``recordings/theta`` by default), under plain names only. The history for the
+plots adds q_ref (at the history rate) and theta (10 Hz, the last minute).
+
 Threads: the loop thread is the only one that steps the simulator and the
 controller. Every other thread (FastAPI handlers, viser callbacks, the viewer)
 talks to the plant through the thread-safe methods below, which hold the
@@ -29,26 +35,32 @@ controller step.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import logging
 import math
+import re
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from controllers.adaptive import AdaptiveGains
 from controllers.gains import MPCWeights
 from controllers.goals import GoalScript
-from plant import PLANT_NAMES, load_model
+from controllers.theta import ThetaFileError, read_theta_file, save_theta
+from plant import LB_KG, PLANT_NAMES, load_model
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo
 from plant.model import ArmModel, validate_payload
 from plant.simulator import SimulatedPlant
 
 from console.control import (
-    CONTROL_MODES,
     DEFAULT_MODE,
     OPEN_LOOP,
+    AdaptiveStatus,
     ClosedLoop,
     ControllerActiveError,
     ControllerFactory,
@@ -56,6 +68,8 @@ from console.control import (
     GainField,
     build_controller,
     gain_fields,
+    mode_for_plant,
+    patch_adaptive_gains,
     patch_weights,
     validate_mode,
 )
@@ -65,6 +79,9 @@ __all__ = [
     "LoopStats",
     "Snapshot",
     "History",
+    "ThetaHistory",
+    "ThetaFile",
+    "ThetaNotFoundError",
     "Runtime",
     "PlantFactory",
     "ModelFactory",
@@ -84,6 +101,30 @@ ModelFactory = Callable[[str], ArmModel]
 _LIMIT_TOLERANCE = 1e-9
 # Shortest pause between two ticks, seconds (see Runtime._run).
 _MIN_IDLE_S = 2e-4
+# theta history for plots: sample period (sim time) and length.
+_THETA_PERIOD_S = 0.1
+_THETA_HISTORY_S = 60.0
+# How long a caller waits for the loop thread to run its request (the loop takes one at every
+# iteration, about a millisecond plus a controller step).
+_LOOP_CALL_TIMEOUT_S = 5.0
+# Names of theta files: letters, digits, '.', '_', '-'; no path separators, no leading dot.
+_THETA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
+DEFAULT_THETA_DIR = Path("recordings") / "theta"
+"""Where theta files land by default (beside the recordings, relative to the working directory)."""
+
+
+class ThetaNotFoundError(LookupError):
+    """A theta file name that is not among the saved ones."""
+
+
+@dataclass(frozen=True)
+class ThetaFile:
+    """A saved theta file: its name (without ``.json``) and what it says about itself."""
+
+    name: str
+    plant: str | None
+    saved_at: str | None
+    law: str | None
 
 
 @dataclass(frozen=True)
@@ -124,6 +165,10 @@ class Snapshot:
         stats: loop statistics.
         q_goal_rad: the goal at ``measurement.t_s``, shape (n_joints,).
         control: the controller's statistics (mode, rate, step times, misses).
+        adaptive: the adaptive controller's last tick (q_ref, Omega, theta); None
+            unless an adaptive controller runs.
+        inertia_kg_m2: an inertia estimator's estimate (the Grub's ls-mpc, rls-mpc,
+            mhe-mpc); None otherwise.
     """
 
     plant: str
@@ -136,6 +181,8 @@ class Snapshot:
     stats: LoopStats
     q_goal_rad: np.ndarray
     control: ControlStats
+    adaptive: AdaptiveStatus | None = None
+    inertia_kg_m2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -148,41 +195,69 @@ class History:
         q_goal_rad: goals, shape (m, n_joints).
         step_time_us: the longest controller step since the previous sample,
             us (0 in open loop), shape (m,).
+        q_ref_rad: the adaptive reference model's q_ref (Eq 4.9), shape (m, n_joints);
+            q_goal where no reference model runs (the MPC then tracks q_goal itself).
     """
 
     t_s: np.ndarray
     q_rad: np.ndarray
     q_goal_rad: np.ndarray
     step_time_us: np.ndarray
+    q_ref_rad: np.ndarray
+
+
+@dataclass(frozen=True)
+class ThetaHistory:
+    """The adaptive controller's theta over the last minute (sim time), oldest first.
+
+    Attributes:
+        t_s: sample times, shape (m,).
+        theta: theta (with the composite law's part), flat in the regressor's
+            layout, shape (m, k); k = 0 before the adaptive controller is built.
+    """
+
+    t_s: np.ndarray
+    theta: np.ndarray
 
 
 class _Ring:
-    """A fixed-size ring buffer of (t, q, q_goal, step time) rows; not thread-safe on its own."""
+    """A fixed-size ring buffer of rows of named columns; not thread-safe on its own."""
 
-    def __init__(self, capacity: int, n_joints: int) -> None:
+    def __init__(self, capacity: int, widths: Mapping[str, int]) -> None:
         self._t_s = np.zeros(capacity)
-        self._q_rad = np.zeros((capacity, n_joints))
-        self._q_goal_rad = np.zeros((capacity, n_joints))
-        self._step_time_us = np.zeros(capacity)
+        self._columns = {name: np.zeros((capacity, width)) for name, width in widths.items()}
         self._next = 0
         self._count = 0
 
-    def append(self, t_s: float, q_rad: np.ndarray, q_goal_rad: np.ndarray, step_time_us: float) -> None:
+    def append(self, t_s: float, **rows: np.ndarray | float) -> None:
         i = self._next
         self._t_s[i] = t_s
-        self._q_rad[i] = q_rad
-        self._q_goal_rad[i] = q_goal_rad
-        self._step_time_us[i] = step_time_us
+        for name, row in rows.items():
+            self._columns[name][i] = row
         self._next = (i + 1) % len(self._t_s)
         self._count = min(self._count + 1, len(self._t_s))
 
-    def ordered(self) -> History:
+    def ordered(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         capacity = len(self._t_s)
         if self._count < capacity:
             order = np.arange(self._count)
         else:
             order = np.r_[self._next : capacity, 0 : self._next]
-        return History(self._t_s[order], self._q_rad[order], self._q_goal_rad[order], self._step_time_us[order])
+        return self._t_s[order], {name: column[order] for name, column in self._columns.items()}
+
+    def width(self, name: str) -> int:
+        return self._columns[name].shape[1]
+
+
+class _ThetaCopy:
+    """What :func:`controllers.theta.save_theta` reads of a controller: the copy of its
+    ``theta_state()`` taken in the loop thread between two ticks (the file is written outside it)."""
+
+    def __init__(self, state: dict[str, Any]) -> None:
+        self._state = state
+
+    def theta_state(self) -> dict[str, Any]:
+        return self._state
 
 
 def _default_factory(seed: int) -> PlantFactory:
@@ -236,8 +311,10 @@ class Runtime:
 
     Args:
         plant: name of the initial plant ("grub", "king-louie", "baxter").
-        controller: the initial mode, one of :data:`console.control.CONTROL_MODES`
-            ("open-loop", "ct-mpc" (default), "fs-mpc", "ts-mpc", "integrator").
+        controller: the initial mode, one of :func:`console.control.control_modes` of the
+            plant ("open-loop", "ct-mpc" (default), "fs-mpc", "ts-mpc", "integrator", the
+            adaptive "mrac-mpc", "mrac-direct", "composite-mpc", and on the Grub the
+            inertia estimators "ls-mpc", "rls-mpc", "mhe-mpc").
         seed: seed for every plant this runtime builds.
         tick_s: period of the loop thread; each iteration steps the simulator up
             to wall-clock time (usually one ``sim.dt_s`` step).
@@ -254,6 +331,8 @@ class Runtime:
         warm_up: step a throwaway controller of every mode once now, so that
             compiled kernels load before real time starts (see
             :meth:`console.control.ClosedLoop.warm_up`).
+        theta_dir: where theta files are saved and loaded (default
+            ``recordings/theta`` of the working directory).
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`.
     """
@@ -272,6 +351,7 @@ class Runtime:
         model_factory: ModelFactory | None = None,
         controller_factory: ControllerFactory | None = None,
         warm_up: bool = True,
+        theta_dir: Path | str | None = None,
     ) -> None:
         if tick_s <= 0.0 or not math.isfinite(tick_s):
             raise ValueError(f"tick_s must be a positive number of seconds, got {tick_s}")
@@ -279,14 +359,16 @@ class Runtime:
             raise ValueError(f"max_catch_up_steps must be >= 1, got {max_catch_up_steps}")
         if not (history_s > 0.0 and history_rate_hz > 0.0):
             raise ValueError(f"history_s and history_rate_hz must be positive, got {history_s}, {history_rate_hz}")
-        validate_mode(controller)
+        validate_mode(controller, plant)
         self._factory = plant_factory or _default_factory(seed)
+        self._theta_dir = Path(theta_dir) if theta_dir is not None else DEFAULT_THETA_DIR
         self._model_factory = model_factory or load_model
         self._controller_factory = controller_factory or build_controller
         self._tick_s = float(tick_s)
         self._max_catch_up_steps = int(max_catch_up_steps)
         self._history_capacity = max(2, int(round(history_s * history_rate_hz)))
         self._history_period_s = 1.0 / history_rate_hz
+        self._theta_capacity = max(2, int(round(_THETA_HISTORY_S / _THETA_PERIOD_S)))
 
         # Guards the simulator, the closed loop's identity and everything the loop
         # changes while stepping.
@@ -408,19 +490,31 @@ class Runtime:
                 ),
                 q_goal_rad=self._q_goal_rad.copy(),
                 control=self._published_loop.stats(),
+                adaptive=self._published_loop.adaptive_status(),
+                inertia_kg_m2=self._published_loop.inertia_estimate_kg_m2(),
             )
 
     def history(self) -> History:
-        """Joint angles, goals and step times over the last ``history_s`` of sim time, oldest first."""
+        """Joint angles, goals, q_ref and step times over the last ``history_s`` of sim time, oldest first."""
         with self._pub_lock:
-            return self._history.ordered()
+            t_s, cols = self._history.ordered()
+        return History(t_s, cols["q"], cols["q_goal"], cols["step_us"][:, 0], cols["q_ref"])
+
+    def theta_history(self) -> ThetaHistory:
+        """The adaptive controller's theta over the last minute of sim time, oldest first."""
+        with self._pub_lock:
+            ring = self._theta_history
+            if ring is None:
+                return ThetaHistory(np.zeros(0), np.zeros((0, 0)))
+            t_s, cols = ring.ordered()
+        return ThetaHistory(t_s, cols["theta"])
 
     # ------------------------------------------------------------------ control queries
 
     @property
     def controller_names(self) -> tuple[str, ...]:
-        """The modes :meth:`set_controller` accepts."""
-        return CONTROL_MODES
+        """The modes :meth:`set_controller` accepts on the plant running now."""
+        return self._loop.modes
 
     @property
     def controller(self) -> str:
@@ -477,6 +571,26 @@ class Runtime:
                 self._u = applied
                 self._write_faults = status.faults
         return applied.copy()
+
+    def set_payload_lb(self, lb: float) -> float:
+        """:meth:`set_payload` in pounds (the thesis's payloads: 0 to 3 lb); returns kg.
+
+        Raises:
+            ValueError: negative, NaN/inf or above the plant's maximum, in lb and kg.
+        """
+        try:
+            value = float(lb)
+        except (TypeError, ValueError):
+            raise ValueError(f"payload lb must be a number, got {lb!r}") from None
+        if not math.isfinite(value) or value < 0.0:
+            raise ValueError(f"payload lb must be a finite number >= 0, got {value}")
+        max_kg = self.info.max_payload_kg
+        if value * LB_KG > max_kg + 1e-9:
+            raise ValueError(
+                f"payload {value:g} lb ({value * LB_KG:.3f} kg) exceeds {self.plant}'s maximum of "
+                f"{max_kg / LB_KG:.2f} lb ({max_kg:.3f} kg)"
+            )
+        return self.set_payload(value * LB_KG)
 
     def set_payload(self, kg: float) -> float:
         """Attach a payload of ``kg`` (0 detaches it); returns the payload now held.
@@ -553,6 +667,182 @@ class Runtime:
             self._loop.request_goal(goal)
         return goal
 
+    # ------------------------------------------------------------------ adaptation
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether an adaptive mode (mrac-mpc, mrac-direct, composite-mpc) is selected."""
+        return self._loop.adaptive
+
+    @property
+    def law(self) -> str | None:
+        """The adaptive law asked for last (None unless an adaptive mode is selected)."""
+        return self._loop.law
+
+    def adaptive_layout(self) -> tuple[tuple[str, ...], ...]:
+        """The regressor elements per adapted link (builds the adaptive controller if need be)."""
+        return self._loop.adaptive_controller().regressor.layout
+
+    def adaptive_parameter_layout(self) -> tuple[tuple[str, ...], ...]:
+        """The names of every adapted parameter per link, as in the theta history:
+        the regressor elements, then the composite law's (``pe:...``)."""
+        return self._loop.adaptive_controller().parameter_layout()
+
+    def adaptive_links(self) -> tuple[str, ...]:
+        """The adapted joints' names, one per link of :meth:`adaptive_layout`."""
+        controller = self._loop.adaptive_controller()
+        return tuple(self.info.joint_names[j] for j in controller.joints)
+
+    @property
+    def adaptive_gains(self) -> AdaptiveGains:
+        """The adaptive gains asked for last (the running adaptive controller follows within a tick)."""
+        return self._loop.adaptive_gains
+
+    def set_law(self, law: str) -> str:
+        """Switch the running adaptive controller's law live, theta kept ("none", "mrac-mpc",
+        "mrac-direct", "composite-mpc"); returns it.
+
+        Raises:
+            ValueError: an unknown law. AdaptiveInactiveError: no adaptive mode is selected.
+        """
+        with self._switch_lock:
+            self._loop.request_law(law)
+        logger.info("adaptive law %s requested on %s", law, self.plant)
+        return law
+
+    def patch_adaptive_gains(self, patch: Mapping[str, object]) -> AdaptiveGains:
+        """Replace the adaptive gains in ``patch``, keep the others; returns them all.
+
+        Raises:
+            ValueError: an unknown field, a wrong shape, NaN/inf or a negative value; the
+                message names the field, the link and the element. Nothing changes then.
+        """
+        with self._switch_lock:
+            loop = self._loop
+            controller = loop.adaptive_controller()
+            links = tuple(loop.info.joint_names[j] for j in controller.joints)
+            gains = patch_adaptive_gains(loop.adaptive_gains, patch, links, controller.regressor.layout)
+            loop.request_adaptive_gains(gains)
+        return gains
+
+    def theta(self) -> dict[str, Any]:
+        """What the adaptive controller has learnt (:meth:`AdaptiveMPC.theta_state`), read in
+        the loop thread between two ticks."""
+        with self._switch_lock:
+            controller = self._loop.adaptive_controller()
+            return self._in_loop(controller.theta_state)
+
+    def reset_theta(self) -> None:
+        """theta (and the composite law's estimate) back to zero, between two ticks."""
+        with self._switch_lock:
+            controller = self._loop.adaptive_controller()
+            self._in_loop(controller.reset_theta)
+        logger.info("theta reset on %s", self.plant)
+
+    @property
+    def theta_dir(self) -> Path:
+        """Where theta files are saved."""
+        return self._theta_dir
+
+    def theta_files(self) -> list[ThetaFile]:
+        """The saved theta files, newest first (files that do not read as theta files are left out)."""
+        if not self._theta_dir.is_dir():
+            return []
+        out = []
+        for path in self._theta_dir.glob("*.json"):
+            if not _THETA_NAME.match(path.stem):
+                continue
+            try:
+                doc = read_theta_file(path)
+            except ThetaFileError:
+                continue
+            info = ThetaFile(path.stem, doc.get("plant"), doc.get("saved_at"), doc.get("law"))
+            out.append((path.stat().st_mtime, info))
+        return [f for _mtime, f in sorted(out, key=lambda item: (-item[0], item[1].name))]
+
+    def save_theta(self, name: str | None = None) -> ThetaFile:
+        """Save theta to ``<theta_dir>/<name>.json`` (default name: the time now); an existing
+        file of that name is replaced.
+
+        Raises:
+            ValueError: a name that is not a plain file name.
+        """
+        if name:
+            stem = self._theta_stem(name)
+        else:  # the time now; a second save within the same second gets -2, -3, ...
+            stem = base = time.strftime("%Y%m%d-%H%M%S")
+            k = 1
+            while (self._theta_dir / f"{stem}.json").exists():
+                k += 1
+                stem = f"{base}-{k}"
+        path = self._theta_dir / f"{stem}.json"
+        with self._switch_lock:
+            loop = self._loop
+            controller = loop.adaptive_controller()
+            state = self._in_loop(controller.theta_state)
+            save_theta(path, _ThetaCopy(state), loop.info.name)  # type: ignore[arg-type]
+        doc = read_theta_file(path)
+        logger.info("theta of %s saved to %s", self.plant, path)
+        return ThetaFile(stem, doc.get("plant"), doc.get("saved_at"), doc.get("law"))
+
+    def load_theta(self, name: str) -> ThetaFile:
+        """Load the saved theta file ``name`` into the adaptive controller, between two ticks.
+
+        Raises:
+            ValueError: a name that is not a plain file name (e.g. ``../x``).
+            ThetaNotFoundError: no saved file of that name.
+            ThetaFileError (a ValueError): the file is malformed, or belongs to another
+                plant, other joints or another regressor; the controller is then untouched.
+        """
+        stem = self._theta_stem(name)
+        path = self._theta_dir / f"{stem}.json"
+        if not path.is_file():
+            known = ", ".join(f.name for f in self.theta_files()) or "none"
+            raise ThetaNotFoundError(f"no saved theta file {stem!r}; saved: {known}")
+        doc = read_theta_file(path)  # the file is read here, not in the loop thread
+        with self._switch_lock:
+            loop = self._loop
+            if doc.get("plant") != loop.info.name:
+                raise ThetaFileError(f"{path.name}: theta of plant {doc.get('plant')!r}, not {loop.info.name!r}")
+            controller = loop.adaptive_controller()
+
+            def load() -> None:
+                try:
+                    controller.load_theta_state(doc)  # validates everything before it assigns
+                except (KeyError, TypeError, ValueError) as err:
+                    raise ThetaFileError(f"{path.name}: {err}") from None
+
+            self._in_loop(load)
+        logger.info("theta of %s loaded from %s", self.plant, path)
+        return ThetaFile(stem, doc.get("plant"), doc.get("saved_at"), doc.get("law"))
+
+    @staticmethod
+    def _theta_stem(name: str) -> str:
+        """``name`` without ``.json``, if it is a plain file name; else ValueError."""
+        text = str(name).strip()
+        if text.endswith(".json"):
+            text = text[: -len(".json")]
+        if not _THETA_NAME.match(text) or ".." in text:
+            raise ValueError(
+                f"theta file name {name!r}: use letters, digits, '.', '_' and '-' only (at most 80, "
+                "no path, no leading dot)"
+            )
+        return text
+
+    def _in_loop(self, fn: Callable[[], Any]) -> Any:
+        """Run ``fn`` in the loop thread between two ticks and return its result (switch lock held,
+        so the loop is not replaced meanwhile). Without a running loop thread, runs it here."""
+        loop = self._loop
+        future = loop.call_in_loop(fn)
+        if not self.running:
+            with self._sim_lock:
+                loop.run_actions()
+        try:
+            return future.result(timeout=_LOOP_CALL_TIMEOUT_S)
+        except concurrent.futures.TimeoutError:
+            future.cancel()
+            raise RuntimeError(f"the control loop did not take the request within {_LOOP_CALL_TIMEOUT_S:g} s") from None
+
     def switch_plant(self, name: str) -> PlantInfo:
         """Replace the running plant by a freshly built one; returns its info.
 
@@ -567,7 +857,10 @@ class Runtime:
         """
         with self._switch_lock:
             new_sim = self._factory(name)  # raises UnknownPlantError (a ValueError)
-            new_loop = self._new_loop(new_sim, self._loop.mode)
+            mode = mode_for_plant(self._loop.mode, new_sim.info.name)
+            if mode != self._loop.mode:
+                logger.warning("%s does not run on %s; switching to %s", self._loop.mode, name, mode)
+            new_loop = self._new_loop(new_sim, mode)
             with self._sim_lock:
                 self._sim = new_sim
                 self._loop = new_loop
@@ -614,30 +907,53 @@ class Runtime:
         self._payload_kg = float(self._sim.payload_kg)
         self._published_loop = self._loop
         self._q_goal_rad = self._loop.q_goal(self._latest.t_s).copy()
-        self._history = _Ring(self._history_capacity, self._sim.info.n_joints)
+        n = self._sim.info.n_joints
+        self._history = _Ring(self._history_capacity, {"q": n, "q_goal": n, "q_ref": n, "step_us": 1})
+        self._theta_history: _Ring | None = None  # sized at the first theta
         self._next_history_t_s = self._latest.t_s
-        self._record_history(self._latest, self._q_goal_rad, 0.0)
+        self._next_theta_t_s = self._latest.t_s
+        self._record_history(self._latest, self._q_goal_rad, self._q_goal_rad, 0.0)
 
     def _reanchor(self) -> None:
         """Tie sim time to wall time from now on (sim lock held)."""
         self._anchor_wall_s = time.perf_counter()
         self._steps_since_anchor = 0
 
-    def _record_history(self, m: Measurement, q_goal_rad: np.ndarray, step_time_us: float) -> None:
+    def _record_history(
+        self, m: Measurement, q_goal_rad: np.ndarray, q_ref_rad: np.ndarray, step_time_us: float
+    ) -> None:
         """Append a sample when one is due (pub lock held)."""
         if m.t_s + 1e-12 >= self._next_history_t_s:
-            self._history.append(m.t_s, m.q_rad, q_goal_rad, step_time_us)
+            self._history.append(m.t_s, q=m.q_rad, q_goal=q_goal_rad, q_ref=q_ref_rad, step_us=step_time_us)
             self._next_history_t_s = m.t_s + self._history_period_s
+
+    def _record_theta(self, t_s: float, theta: np.ndarray) -> None:
+        """Append a theta sample (pub lock held); the ring is sized by the first one."""
+        ring = self._theta_history
+        if ring is None or ring.width("theta") != theta.size:
+            ring = self._theta_history = _Ring(self._theta_capacity, {"theta": theta.size})
+        ring.append(t_s, theta=theta)
 
     def _publish(self, m: Measurement, loop: ClosedLoop) -> None:
         """Publish ``m`` and the goal at its time (loop thread, sim lock held)."""
         q_goal = loop.q_goal(m.t_s)
         due = m.t_s + 1e-12 >= self._next_history_t_s
         peak_us = loop.take_peak_step_time_us() if due else 0.0
+        q_ref = q_goal
+        theta = None
+        if due:
+            status = loop.adaptive_status()
+            if status is not None:
+                q_ref = np.where(np.isfinite(status.q_ref_rad), status.q_ref_rad, q_goal)
+            if m.t_s + 1e-12 >= self._next_theta_t_s:
+                theta = loop.theta_now()
         with self._pub_lock:
             self._latest = m
             self._q_goal_rad = q_goal
-            self._record_history(m, q_goal, peak_us)
+            self._record_history(m, q_goal, q_ref, peak_us)
+            if theta is not None:
+                self._record_theta(m.t_s, theta)
+                self._next_theta_t_s = m.t_s + _THETA_PERIOD_S
 
     def _update_rate(self, now_s: float) -> None:
         """Steps per wall second over the last second, sampled every 50 ms."""

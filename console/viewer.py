@@ -5,17 +5,26 @@ and, in ``add_folder`` blocks:
 
 - "Plant": a plant dropdown, the loop status and a reset button;
 - "Controller": the control mode (open-loop, ct-mpc, fs-mpc, ts-mpc,
-  integrator) and its status (rate achieved, last and median step time,
-  deadline misses, solver failures, faults);
+  integrator, the adaptive mrac-mpc, mrac-direct, composite-mpc, and on the
+  Grub the inertia estimators ls-mpc, rls-mpc, mhe-mpc) and its status (rate
+  achieved, last and median step time, deadline misses, solver failures,
+  faults);
 - "Goal": steps or a sine (amplitude, hold time or period, which joints) with
   Start and Stop;
 - "Gains": one folder per joint with a slider per MPC weight; the gains, their
   descriptions and slider ranges come from the pydantic schema
   (:mod:`controllers.gains`, ``json_schema_extra``);
+- "Adaptation" (folded away): the adaptive law (none, mrac-mpc, mrac-direct,
+  composite-mpc, switched live on the running adaptive controller), its
+  status, theta save / load / reset, one folder per adapted link with
+  alpha_ref and Gamma and sigma per regressor element (from
+  :class:`controllers.adaptive.AdaptiveGains`; a change applies when the
+  slider has been let go, not while it is dragged), the deadband and the
+  composite law's settings, and theta plots per link;
 - "Command": one slider per input (chamber pressure in kPa for the pneumatic
   arms, q_des in degrees for Baxter), live only in open loop (in closed loop
-  they show the controller's command), and payload buttons;
-- "Plots": q and q_goal per joint (deg) and the controller's step time (us).
+  they show the controller's command), and payload buttons 0, 1, 2, 3 lb;
+- "Plots": q, q_goal and q_ref per joint (deg) and the controller's step time (us).
 
 It never touches physics: it reads :meth:`Runtime.snapshot` and
 :meth:`Runtime.history` from its own thread, moving the 3D model at most at
@@ -47,11 +56,20 @@ from viser.extras import ViserUrdf
 import plant
 from plant.interface import InputKind, PlantInfo
 
-from console.control import OPEN_LOOP, ControllerActiveError, ControlStats, GainField
+from controllers.adaptive import ADAPTIVE_LAWS
+from console.control import (
+    OPEN_LOOP,
+    AdaptiveGainField,
+    AdaptiveInactiveError,
+    ControllerActiveError,
+    ControlStats,
+    GainField,
+    adaptive_gain_fields,
+)
 from console.goal import LiveGoal, build_sine, build_steps
-from console.runtime import History, Runtime, Snapshot
+from console.runtime import History, Runtime, Snapshot, ThetaHistory
 
-__all__ = ["Viewer", "load_urdf", "payload_to_attach_kg"]
+__all__ = ["Viewer", "load_urdf", "PAYLOAD_BUTTONS_LB"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +87,16 @@ _CAMERA_DIRECTIONS = {
 # runtime's command (the callback may not have reached the runtime yet).
 _USER_GRACE_S = 0.5
 _GOAL_DASH = (6.0, 4.0)
+_REF_DASH = (2.0, 3.0)
+PAYLOAD_BUTTONS_LB = ("0", "1", "2", "3")
+"""The payload buttons, in lb (the thesis's payloads; 3 lb is King Louie's maximum)."""
+# An adaptive gain slider applies its value once it has not moved for this long (let go).
+_RELEASE_S = 0.3
+# theta plots refresh at most this often, s (the history holds a sample per 0.1 s).
+_THETA_PLOT_PERIOD_S = 0.5
+# The saved theta files are listed again at most this often, s.
+_THETA_FILES_PERIOD_S = 2.0
+_NO_THETA_FILE = "(none saved)"
 # Goal folder defaults and ranges.
 _GOAL_AMPLITUDE_DEG = (-90.0, 90.0, 1.0, 20.0)  # min, max, step, initial
 _GOAL_HOLD_S = (0.5, 20.0, 0.5, 4.0)
@@ -100,17 +128,6 @@ def load_urdf(urdf_path: Path) -> yourdfpy.URDF:
         load_collision_meshes=False,
         filename_handler=resolve,
     )
-
-
-def payload_to_attach_kg(info: PlantInfo) -> float:
-    """The payload the "Attach payload" button attaches: 3 lb, or the plant's maximum."""
-    return min(3.0 * plant.LB_KG, info.max_payload_kg)
-
-
-def _payload_label(kg: float) -> str:
-    if math.isclose(kg, 3.0 * plant.LB_KG, rel_tol=1e-6):
-        return "Attach payload (3 lb)"
-    return f"Attach payload ({kg:.2f} kg)"
 
 
 def _input_joint(info: PlantInfo, index: int) -> tuple[int, str]:
@@ -152,6 +169,25 @@ class _GoalWidgets:
 
 
 @dataclass
+class _AdaptationWidgets:
+    """The "Adaptation" folder's inputs, plots and the edits waiting to be applied."""
+
+    links: tuple[str, ...]
+    layout: tuple[tuple[str, ...], ...]
+    law: viser.GuiDropdownHandle[str]
+    status: viser.GuiMarkdownHandle
+    files: viser.GuiDropdownHandle[str]
+    sliders: dict[tuple[str, int, int], viser.GuiSliderHandle] = field(default_factory=dict)
+    plots: list[viser.GuiUplotHandle] = field(default_factory=list)
+    plot_layout: tuple[tuple[str, ...], ...] = ()  # the plotted parameters per link (theta, then pe:)
+    pending: dict[tuple[str, int, int], tuple[float, float]] = field(default_factory=dict)  # key -> (value, when)
+    last_status: str = ""
+    last_plot_s: float = 0.0
+    last_files_s: float = 0.0
+    last_theta_t_s: float = -1.0
+
+
+@dataclass
 class _PlantView:
     """Everything the viewer shows for one plant; rebuilt on a plant switch."""
 
@@ -165,6 +201,7 @@ class _PlantView:
     sliders: list[viser.GuiSliderHandle] = field(default_factory=list)
     gain_sliders: dict[tuple[str, int], viser.GuiSliderHandle] = field(default_factory=dict)
     goal: _GoalWidgets | None = None
+    adaptation: _AdaptationWidgets | None = None
     plot: viser.GuiUplotHandle | None = None
     step_plot: viser.GuiUplotHandle | None = None
     last_q_rad: np.ndarray | None = None
@@ -188,6 +225,23 @@ def _controller_status(stats: ControlStats) -> str:
     if stats.last_fault:
         text += f"  \nlast fault: `{stats.last_fault[:160]}`"
     return text
+
+
+def _adaptation_status(snap: Snapshot, mode: str, law: str | None) -> str:
+    """The "Adaptation" folder's status text."""
+    status = snap.adaptive
+    if law is None:
+        return f"no adaptive controller runs ({mode}); select mrac-mpc, mrac-direct or composite-mpc"
+    if status is None:
+        return f"**{law}** · starting..."
+    reference = "q_ref = q_goal (sine)" if status.reference_passthrough else "q_ref: reference model (Eq 4.9)"
+    adapting = [str(j + 1) for j, on in zip(status.joints, status.adapting) if on]
+    omega = ", ".join(f"{v:.2f}" for v in status.omega_rad_s2)
+    return (
+        f"**{status.law}** · {reference}  \n"
+        f"adapting links: {', '.join(adapting) if adapting else 'none (within the deadband)'}  \n"
+        f"Omega = [{omega}] rad/s^2"
+    )
 
 
 def _goal_status(goal: LiveGoal, t_s: float) -> str:
@@ -262,6 +316,7 @@ class Viewer:
         self._urdf_cache: dict[Path, yourdfpy.URDF] = {}  # Baxter's meshes take seconds to load
         self._command_lock = threading.Lock()  # slider callbacks' read-modify-write of u
         self._gains_lock = threading.Lock()  # gain slider callbacks' read-modify-write of the weights
+        self._adaptive_lock = threading.Lock()  # adaptive slider edits waiting to be applied
         self._touches = _UserTouches()
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
@@ -382,21 +437,30 @@ class Viewer:
             view.goal = self._add_goal_inputs(view)
         with self._folder(view, "Gains", 3):
             view.gain_sliders = self._add_gain_sliders(view)
+        try:
+            links, layout = self._runtime.adaptive_links(), self._runtime.adaptive_layout()
+        except AdaptiveInactiveError:  # a controller factory without adaptive controllers (tests)
+            links, layout = (), ()
+        if layout:
+            with self._folder(view, "Adaptation", 3.5, expand=False):
+                view.adaptation = self._add_adaptation(view, links, layout)
         with self._folder(view, f"Command: {info.name}", 4):
             view.sliders = self._add_input_sliders(snap)
-            attach_kg = payload_to_attach_kg(info)
-            attach = server.gui.add_button(_payload_label(attach_kg), icon=viser.Icon.WEIGHT)
-            detach = server.gui.add_button("Detach payload")
+            payload = server.gui.add_button_group(
+                "Payload (lb)", PAYLOAD_BUTTONS_LB,
+                hint=f"attach a payload mid-run (0 removes it); at most {info.max_payload_kg / plant.LB_KG:.2f} lb",
+            )
         with self._folder(view, "Plots", 5):
             view.plot, view.step_plot = self._add_plots(snap)
 
-        @attach.on_click
+        @payload.on_click
         def _(event: viser.GuiEvent) -> None:
-            self._set_payload(event, attach_kg)
-
-        @detach.on_click
-        def _(event: viser.GuiEvent) -> None:
-            self._set_payload(event, 0.0)
+            if self._runtime.snapshot().plant_serial != view.serial:
+                return
+            try:
+                self._runtime.set_payload_lb(float(event.target.value))
+            except ValueError as err:
+                self._notify(event, "Payload refused", str(err))
 
         self._view = view
         self._update_scene(snap, force=True)
@@ -510,6 +574,232 @@ class Viewer:
 
         return on_update
 
+    # -- adaptation --------------------------------------------------------------
+
+    def _add_adaptation(
+        self, view: _PlantView, links: tuple[str, ...], layout: tuple[tuple[str, ...], ...]
+    ) -> _AdaptationWidgets:
+        """Law, status, theta save / load / reset, gains per link and theta plots."""
+        server = self._server
+        assert server is not None
+        runtime = self._runtime
+        law = server.gui.add_dropdown(
+            "Adaptive law", ADAPTIVE_LAWS, initial_value=runtime.law or "none",
+            hint="switched live on the running adaptive controller; theta is kept",
+        )
+        status = server.gui.add_markdown("starting...")
+        name = server.gui.add_text("Theta file name", "", hint="optional; empty: the time now")
+        save = server.gui.add_button("Save theta", icon=viser.Icon.DEVICE_FLOPPY)
+        names = self._theta_file_names()
+        files = server.gui.add_dropdown("Saved theta", names, initial_value=names[0],
+                                        hint=f"files in {runtime.theta_dir}")
+        load = server.gui.add_button("Load theta", icon=viser.Icon.UPLOAD)
+        reset = server.gui.add_button("Reset theta", icon=viser.Icon.REFRESH, color="red")
+        widgets = _AdaptationWidgets(links=links, layout=layout, law=law, status=status, files=files)
+        gains = runtime.adaptive_gains
+        fields = {f.name: f for f in adaptive_gain_fields()}
+        for i, (joint, elements) in enumerate(zip(links, layout)):
+            with server.gui.add_folder(f"L{i + 1} {joint}", expand_by_default=False):
+                self._add_adaptive_slider(view, widgets, fields["alpha_ref"], "alpha_ref (1/s)", (i, -1),
+                                          gains.alpha_ref[i])
+                for j, element in enumerate(elements):
+                    self._add_adaptive_slider(view, widgets, fields["gamma"], f"gamma {element}", (i, j),
+                                              gains.gamma[i][j])
+                for j, element in enumerate(elements):
+                    self._add_adaptive_slider(view, widgets, fields["sigma"], f"sigma {element}", (i, j),
+                                              gains.sigma[i][j])
+        with server.gui.add_folder("Deadband and composite law", expand_by_default=False):
+            for f in fields.values():
+                if f.shape == "scalar":
+                    self._add_adaptive_slider(view, widgets, f, f.name, (-1, -1), float(getattr(gains, f.name)))
+        with server.gui.add_folder("theta plots", expand_by_default=False):
+            widgets.plot_layout = self._runtime.adaptive_parameter_layout()
+            widgets.plots = self._add_theta_plots(links, widgets.plot_layout)
+
+        @law.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if event.client is None:  # following the runtime
+                return
+            self._touches.touch(event.target)
+            if self._runtime.snapshot().plant_serial != view.serial or event.target.value == self._runtime.law:
+                return
+            try:
+                self._runtime.set_law(event.target.value)
+            except (ValueError, AdaptiveInactiveError) as err:
+                self._notify(event, "Law not switched", str(err))
+
+        @save.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if self._runtime.snapshot().plant_serial != view.serial:
+                return
+            try:
+                saved = self._runtime.save_theta(name.value.strip() or None)
+            except (ValueError, OSError, RuntimeError) as err:
+                self._notify(event, "theta not saved", str(err))
+                return
+            widgets.last_files_s = 0.0  # list the files again at the next refresh
+            self._inform(event, "theta saved", f"{saved.name}.json in {self._runtime.theta_dir}")
+
+        @load.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if self._runtime.snapshot().plant_serial != view.serial or files.value == _NO_THETA_FILE:
+                return
+            try:
+                self._runtime.load_theta(files.value)
+            except (ValueError, LookupError, RuntimeError) as err:
+                self._notify(event, "theta not loaded", str(err))
+                return
+            self._inform(event, "theta loaded", files.value)
+
+        @reset.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if self._runtime.snapshot().plant_serial != view.serial:
+                return
+            try:
+                self._runtime.reset_theta()
+            except RuntimeError as err:
+                self._notify(event, "theta not reset", str(err))
+
+        return widgets
+
+    def _add_adaptive_slider(
+        self, view: _PlantView, widgets: _AdaptationWidgets, gain: AdaptiveGainField, label: str,
+        where: tuple[int, int], value: float,
+    ) -> None:
+        """A slider of one adaptive gain (a link's, a link element's or a scalar); the range
+        is the schema's, widened to twice the value when the value lies beyond it."""
+        server = self._server
+        assert server is not None
+        lo, hi, step = gain.slider_min, gain.slider_max, gain.slider_step
+        if value > hi:
+            hi = float(10 ** math.ceil(math.log10(2.0 * value)))
+        slider = server.gui.add_slider(label, min=lo, max=hi, step=step, initial_value=_on_step(value, lo, hi, step),
+                                       hint=gain.description)
+        key = (gain.name, *where)
+        widgets.sliders[key] = slider
+
+        @slider.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if event.client is None:  # moved by the viewer to follow the runtime
+                return
+            self._touches.touch(event.target)
+            with self._adaptive_lock:
+                widgets.pending[key] = (float(event.target.value), time.monotonic())
+
+    def _apply_adaptive_edits(self, view: _PlantView, widgets: _AdaptationWidgets) -> None:
+        """Apply the adaptive sliders that have been let go (none moved for ``_RELEASE_S``), in one patch."""
+        now = time.monotonic()
+        with self._adaptive_lock:
+            if not widgets.pending or any(now - when < _RELEASE_S for _value, when in widgets.pending.values()):
+                return
+            edits, widgets.pending = widgets.pending, {}
+        if self._runtime.snapshot().plant_serial != view.serial:  # sliders of a plant that is gone
+            return
+        gains = self._runtime.adaptive_gains
+        if list(gains.shape()) != [len(link) for link in widgets.layout]:
+            return
+        patch: dict[str, object] = {}
+        for (name, i, j), (value, _when) in edits.items():
+            if name == "alpha_ref":
+                current = patch.setdefault(name, list(gains.alpha_ref))
+                current[i] = value  # type: ignore[index]
+            elif name in ("gamma", "sigma"):
+                current = patch.setdefault(name, [list(link) for link in getattr(gains, name)])
+                current[i][j] = value  # type: ignore[index]
+            else:
+                patch[name] = value
+        try:
+            self._runtime.patch_adaptive_gains(patch)
+        except ValueError as err:
+            logger.warning("adaptive gains refused: %s", err)
+            for client in self._clients():
+                client.add_notification("Adaptive gain refused", str(err), auto_close_seconds=5.0, color="red")
+
+    def _theta_file_names(self) -> tuple[str, ...]:
+        """The saved theta files of the running plant first, then the others'."""
+        files = self._runtime.theta_files()
+        plant_name = self._runtime.plant
+        names = [f.name for f in files if f.plant == plant_name] + [f.name for f in files if f.plant != plant_name]
+        return tuple(names) or (_NO_THETA_FILE,)
+
+    def _add_theta_plots(
+        self, links: tuple[str, ...], layout: tuple[tuple[str, ...], ...]
+    ) -> list[viser.GuiUplotHandle]:
+        """One plot per adapted link: theta of each regressor element over the last minute."""
+        server = self._server
+        assert server is not None
+        history = self._runtime.theta_history()
+        plots = []
+        start = 0
+        for i, (joint, elements) in enumerate(zip(links, layout)):
+            series = [viser.uplot.Series(label="t (s)")]
+            for j, element in enumerate(elements):
+                series.append(viser.uplot.Series(label=element, stroke=_PLOT_COLORS[j % len(_PLOT_COLORS)],
+                                                 width=1.5, dash=None if j < len(_PLOT_COLORS) else _GOAL_DASH))
+            plots.append(server.gui.add_uplot(
+                data=self._theta_data(history, start, len(elements)),
+                series=tuple(series),
+                title=f"theta, link {i + 1} {joint}",
+                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
+                legend=viser.uplot.Legend(show=True),
+                aspect=1.6,
+            ))
+            start += len(elements)
+        return plots
+
+    @staticmethod
+    def _theta_data(history: ThetaHistory, start: int, size: int) -> tuple[np.ndarray, ...]:
+        """t, then theta of ``size`` elements from flat index ``start`` (zeros before any sample)."""
+        if len(history.t_s) == 0 or history.theta.shape[1] < start + size:
+            return (np.array([0.0, 1e-3]), *([np.zeros(2)] * size))
+        t_s, theta = history.t_s, history.theta
+        if len(t_s) < 2:  # uPlot wants at least two points
+            t_s, theta = np.array([t_s[0], t_s[0] + 1e-3]), np.repeat(theta, 2, axis=0)
+        return (t_s, *(theta[:, start + j] for j in range(size)))
+
+    def _update_adaptation(self, view: _PlantView, widgets: _AdaptationWidgets, snap: Snapshot) -> None:
+        """Status, law, files, sliders (following gains set elsewhere) and theta plots."""
+        self._apply_adaptive_edits(view, widgets)
+        mode, law = self._runtime.controller, self._runtime.law
+        status = _adaptation_status(snap, mode, law)
+        if status != widgets.last_status:
+            widgets.status.content = status
+            widgets.last_status = status
+        shown = law or "none"
+        if widgets.law.value != shown and not self._touches.recent(widgets.law):
+            widgets.law.value = shown
+        now = time.monotonic()
+        if now - widgets.last_files_s > _THETA_FILES_PERIOD_S:
+            widgets.last_files_s = now
+            names = self._theta_file_names()
+            if tuple(widgets.files.options) != names:
+                widgets.files.options = names
+        gains = self._runtime.adaptive_gains
+        if list(gains.shape()) != [len(link) for link in widgets.layout]:
+            return  # the plant was switched since the snapshot: the next refresh rebuilds the folder
+        with self._adaptive_lock:
+            pending = set(widgets.pending)
+        for key, slider in widgets.sliders.items():
+            if key in pending:
+                continue
+            name, i, j = key
+            value = getattr(gains, name)
+            if name == "alpha_ref":
+                value = value[i]
+            elif name in ("gamma", "sigma"):
+                value = value[i][j]
+            self._touches.sync_slider(slider, float(value))
+        if widgets.plots and now - widgets.last_plot_s > _THETA_PLOT_PERIOD_S:
+            widgets.last_plot_s = now
+            history = self._runtime.theta_history()
+            latest = float(history.t_s[-1]) if len(history.t_s) else -1.0
+            if latest != widgets.last_theta_t_s:
+                widgets.last_theta_t_s = latest
+                start = 0
+                for plot, elements in zip(widgets.plots, widgets.plot_layout):
+                    plot.data = self._theta_data(history, start, len(elements))
+                    start += len(elements)
+
     # -- command -----------------------------------------------------------------
 
     def _add_input_sliders(self, snap: Snapshot) -> list[viser.GuiSliderHandle]:
@@ -573,7 +863,7 @@ class Viewer:
     # -- plots -------------------------------------------------------------------
 
     def _add_plots(self, snap: Snapshot) -> tuple[viser.GuiUplotHandle, viser.GuiUplotHandle]:
-        """q (solid) and q_goal (dashed) per joint, in deg; the controller's step time, in us."""
+        """q (solid), q_goal (dashed) and q_ref (dotted) per joint, in deg; the controller's step time, in us."""
         server = self._server
         assert server is not None
         names = snap.info.joint_names
@@ -585,11 +875,14 @@ class Viewer:
         for i in range(len(names)):
             color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
             series.append(viser.uplot.Series(label=f"J{i + 1} goal", stroke=color, width=1.5, dash=_GOAL_DASH))
+        for i in range(len(names)):
+            color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
+            series.append(viser.uplot.Series(label=f"J{i + 1} q_ref", stroke=color, width=1, dash=_REF_DASH))
         scales = {"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)}
         angles = server.gui.add_uplot(
             data=self._angle_data(history),
             series=tuple(series),
-            title="Joint angles q and goals (deg)",
+            title="Joint angles q, goals and q_ref (deg; q_ref = goal without adaptation)",
             scales=scales,
             legend=viser.uplot.Legend(show=True),
             aspect=1.4,
@@ -624,15 +917,17 @@ class Viewer:
 
     @classmethod
     def _angle_data(cls, history: History) -> tuple[np.ndarray, ...]:
-        """t, then q per joint, then q_goal per joint, in deg."""
+        """t, then q, q_goal and q_ref per joint, in deg."""
         t_s, keep = cls._window(history)
         n = history.q_rad.shape[1]
         if len(keep) == 0:
             zeros = np.zeros(2)
-            return (t_s, *([zeros] * (2 * n)))
+            return (t_s, *([zeros] * (3 * n)))
         q_deg = np.rad2deg(history.q_rad[keep])
         goal_deg = np.rad2deg(history.q_goal_rad[keep])
-        return (t_s, *(q_deg[:, j] for j in range(n)), *(goal_deg[:, j] for j in range(n)))
+        ref_deg = np.rad2deg(history.q_ref_rad[keep])
+        return (t_s, *(q_deg[:, j] for j in range(n)), *(goal_deg[:, j] for j in range(n)),
+                *(ref_deg[:, j] for j in range(n)))
 
     @classmethod
     def _step_data(cls, history: History, rate_hz: float) -> tuple[np.ndarray, ...]:
@@ -676,17 +971,21 @@ class Viewer:
 
     # ------------------------------------------------------------------ helpers
 
-    def _set_payload(self, event: viser.GuiEvent, kg: float) -> None:
-        try:
-            self._runtime.set_payload(kg)
-        except ValueError as err:
-            self._notify(event, "Payload refused", str(err))
-
     @staticmethod
     def _notify(event: viser.GuiEvent, title: str, body: str) -> None:
         logger.warning("%s: %s", title, body)
         if event.client is not None:
             event.client.add_notification(title, body, auto_close_seconds=5.0, color="red")
+
+    @staticmethod
+    def _inform(event: viser.GuiEvent, title: str, body: str) -> None:
+        logger.info("%s: %s", title, body)
+        if event.client is not None:
+            event.client.add_notification(title, body, auto_close_seconds=3.0, color="green")
+
+    def _clients(self) -> list[viser.ClientHandle]:
+        server = self._server
+        return [] if server is None else list(server.get_clients().values())
 
     # ------------------------------------------------------------------ updates
 
@@ -713,6 +1012,11 @@ class Viewer:
         self._remove_plant_view()
         if self._plant_dropdown is not None:
             self._plant_dropdown.value = snap.plant
+        dropdown = self._controller_dropdown
+        modes = tuple(self._runtime.controller_names)  # the Grub's estimators are the Grub's only
+        if dropdown is not None and tuple(dropdown.options) != modes:
+            dropdown.options = modes
+            dropdown.value = self._runtime.controller
         self._build_plant_view(snap)
 
     def _update_scene(self, snap: Snapshot, *, force: bool = False) -> None:
@@ -748,7 +1052,7 @@ class Viewer:
             self._status.content = (
                 f"**{snap.plant}** · sim t = {snap.measurement.t_s:.1f} s  \n"
                 f"loop {stats.loop_rate_hz:.0f} Hz · RTF {stats.real_time_factor:.2f} · "
-                f"payload {snap.payload_kg:.2f} kg"
+                f"payload {snap.payload_kg / plant.LB_KG:.1f} lb ({snap.payload_kg:.2f} kg)"
             )
         mode = self._runtime.controller
         if self._controller_status is not None:
@@ -758,6 +1062,8 @@ class Viewer:
             dropdown.value = mode
         if view.goal is not None:
             self._update_goal_widgets(view, view.goal, snap.measurement.t_s)
+        if view.adaptation is not None:
+            self._update_adaptation(view, view.adaptation, snap)
         self._sync_sliders(view, snap, closed=mode != OPEN_LOOP)
         self._sync_gains(view)
 

@@ -18,6 +18,7 @@ the input it applied, a failure count); it owns no clock and no thread.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal, Sequence
@@ -126,21 +127,55 @@ class LinearizedMPC:
         self._mpc.reset()
         self.u_applied = None if u_applied is None else np.array(u_applied, dtype=float)
 
-    def linearize(self, x: np.ndarray, u: np.ndarray) -> AffineModel:
-        """The stacked discrete model of the controlled joints at (x, u)."""
+    def continuous_model(self, x: np.ndarray, u: np.ndarray) -> lin.LinearModel:
+        """The continuous model this method linearizes to at (x, u): Eq 3.19
+        for TS, the Fixed-State form of Eq 3.8-3.9 / 3.16-3.17 for FS and CT."""
         if self.method == "ts":
-            full = lin.discretize(lin.taylor_series(self.model, x, u), self.dt_s)
-        else:  # CT is the Fixed-State model split per joint (Sec 3.2.3)
-            full = lin.discretize(lin.fixed_state(self.model, x), self.dt_s)
+            return lin.taylor_series(self.model, x, u)
+        return lin.fixed_state(self.model, x)  # CT is the Fixed-State model split per joint (Sec 3.2.3)
+
+    def linearize(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        accel_offset: np.ndarray | None = None,
+        linear: lin.LinearModel | None = None,
+    ) -> AffineModel:
+        """The stacked discrete model of the controlled joints at (x, u).
+
+        ``accel_offset`` (n_joints,), rad/s^2, is added to the acceleration rows
+        of the continuous model before it is discretized: an input-independent
+        disturbance the model should expect, held over the horizon. It is how
+        MRAC/MPC's Omega enters the model (Eq 4.8, with accel_offset = -Omega),
+        discretized exactly with the rest. ``linear`` reuses a
+        :meth:`continuous_model` the caller already has.
+        """
+        linear = linear or self.continuous_model(x, u)
+        if accel_offset is not None:
+            c = linear.c.copy()
+            c[: self.model.n_joints] += accel_offset
+            linear = lin.LinearModel(linear.A, linear.B, c)
+        full = lin.discretize(linear, self.dt_s)
         return lin.decouple(full, x, u, self._state_idx, self._input_idx)
 
-    def step(self, x: np.ndarray, q_goal_rad: np.ndarray) -> ControlOutput:
+    def step(
+        self,
+        x: np.ndarray,
+        q_goal_rad: np.ndarray,
+        accel_offset: np.ndarray | None = None,
+        linear: lin.LinearModel | None = None,
+        u_target: np.ndarray | None = None,
+    ) -> ControlOutput:
         """One tick: the input for the plant given the measured state x.
 
         Args:
             x: measured state, the thesis's order (n_states,).
             q_goal_rad: goal angles of the controlled joints (len(joints),) or
                 of all joints (n_joints,).
+            accel_offset, linear: see :meth:`linearize` (adaptive controllers).
+            u_target: this tick's input target of the cost's target term (Eq
+                3.40's p_target), per controlled joint and joint input
+                (len(joints), inputs per joint); default the weights'.
         Returns the full input vector (uncontrolled joints keep theirs) and
         the plan. The input is always within the input limits.
         """
@@ -151,7 +186,7 @@ class LinearizedMPC:
         q_goal = np.asarray(q_goal_rad, dtype=float)
         if q_goal.size == m.n_joints and len(self.joints) != m.n_joints:
             q_goal = q_goal[list(self.joints)]
-        model = self.linearize(x, u)
+        model = self.linearize(x, u, accel_offset, linear)
         x0 = x[self._state_idx]
         x_ref = np.zeros_like(x0)
         if self.method == "ct":
@@ -159,7 +194,10 @@ class LinearizedMPC:
         else:
             x_ref[0, self._q_pos * len(self.joints) + np.arange(len(self.joints))] = q_goal
         u_prev = u[self._input_idx]
-        plan = self._mpc.solve(model, x0, x_ref, u_prev, self._cost, self._u_min, self._u_max)
+        cost = self._cost
+        if u_target is not None:
+            cost = dataclasses.replace(cost, u_target=self._scatter_rows(np.asarray(u_target, float)))
+        plan = self._mpc.solve(model, x0, x_ref, u_prev, cost, self._u_min, self._u_max)
         u_new = u.copy()
         u_new[self._input_idx] = plan.u[:, 0]
         u_new = np.clip(u_new, m.u_min, m.u_max)

@@ -196,7 +196,8 @@ class ArmModel(ABC):
     def with_joints(self, joints: tuple[str, ...]) -> "ArmModel":
         """A copy that keeps only ``joints`` (in the original order); every
         other joint is locked at 0 and its bodies merge into their parents.
-        Built afresh from the URDF (apply :meth:`perturbed` afterwards)."""
+        Built afresh from the URDF (apply :meth:`perturbed` or
+        :meth:`with_mass_matrix_scale` afterwards: neither is kept)."""
         unknown = [j for j in joints if j not in self.joint_names]
         if unknown or not joints:
             raise ValueError(f"{self.name} has no joints {unknown}; its joints: {', '.join(self.joint_names)}")
@@ -216,6 +217,45 @@ class ArmModel(ABC):
         new = self.copy()
         new.body.scale_links(np.asarray(mass_scale, float), np.asarray(inertia_scale, float))
         return new
+
+    def with_mass_matrix_scale(self, scale: float) -> "ArmModel":
+        """A copy whose joint-space mass matrix (and Coriolis matrix) is
+        ``scale`` times this model's unscaled one, its gravity unchanged.
+
+        The thesis gives its MPC model inertia values no rigid body has (Table
+        4.1: 1 down to 0.001 kg m^2 for the Grub, whose link alone has 0.047)
+        while the model keeps the links' gravity; see
+        :meth:`RigidBody.set_mass_matrix_scale`. Raises ValueError for a
+        non-finite or non-positive ``scale``.
+        """
+        new = self.copy()
+        new.body.set_mass_matrix_scale(scale)
+        return new
+
+    def joint_inertia_scale(self, inertia_kg_m2: float) -> float:
+        """The mass-matrix scale that gives this 1-DoF model the joint inertia
+        ``inertia_kg_m2`` (M of a single revolute joint does not depend on q).
+
+        Raises:
+            ValueError: the model has more than one joint, or the inertia is
+                not finite and > 0.
+        """
+        if self.n_joints != 1:
+            raise ValueError(
+                f"a joint inertia sets M of a 1-DoF model only; {self.name} has {self.n_joints} joints "
+                "(use with_mass_matrix_scale)"
+            )
+        inertia = float(inertia_kg_m2)
+        if not (math.isfinite(inertia) and inertia > 0.0):
+            raise ValueError(f"inertia_kg_m2 must be finite and > 0, got {inertia_kg_m2!r}")
+        scaled = float(self.body.mass_matrix(np.zeros(1))[0, 0])
+        return inertia / (scaled / self.body.mass_matrix_scale)
+
+    def with_joint_inertia(self, inertia_kg_m2: float) -> "ArmModel":
+        """A copy of this 1-DoF model whose M equals ``inertia_kg_m2``, kg m^2,
+        its gravity unchanged (thesis Table 4.1's 0.01 kg m^2 for the Grub, say).
+        Raises ValueError as :meth:`joint_inertia_scale`."""
+        return self.with_mass_matrix_scale(self.joint_inertia_scale(inertia_kg_m2))
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, n_joints={self.n_joints}, payload_kg={self.payload_kg:g})"

@@ -4,6 +4,13 @@
 gravity torques of the links, a point-mass payload at a fixed placement on
 one link, and scaled link masses / inertias for deliberate model error.
 
+A joint-space mass-matrix scale ``s`` (:meth:`RigidBody.set_mass_matrix_scale`)
+turns the dynamics into ``s M(q) qdd + s C(q, qd) qd + G(q) = tau``: the
+inertia of the model changes while its gravity stays. The thesis runs its MPC
+with inertia values no rigid body has (Table 4.1: 1, 0.1, 0.01, 0.001 kg m^2
+for the Grub, whose link alone has 0.047 kg m^2 about the joint, its gravity
+unchanged), which scaling the links' masses or inertias cannot produce.
+
 Following Pinocchio's own style, the ``pin.Model`` is the parameters and a
 ``pin.Data`` is scratch; each :class:`RigidBody` owns one Data, so an instance
 must not be shared between threads (the simulator and each controller hold
@@ -12,6 +19,7 @@ their own, see :meth:`RigidBody.copy`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +68,7 @@ class RigidBody:
         self._base_inertias = [pin.Inertia(i) for i in model.inertias]
         self._payload_kg = 0.0
         self._mount: PayloadMount | None = None
+        self._mm_scale = 1.0
 
     def copy(self) -> "RigidBody":
         """An independent copy (own model and scratch data)."""
@@ -67,6 +76,7 @@ class RigidBody:
         new._init(pin.Model(self.model), self.joint_names)
         new._base_inertias = [pin.Inertia(i) for i in self._base_inertias]
         new.set_payload(self._payload_kg, self._mount)
+        new._mm_scale = self._mm_scale
         return new
 
     @property
@@ -84,6 +94,11 @@ class RigidBody:
     @property
     def payload_kg(self) -> float:
         return self._payload_kg
+
+    @property
+    def mass_matrix_scale(self) -> float:
+        """s of ``s M qdd + s C qd + G = tau`` (1: the rigid body as built)."""
+        return self._mm_scale
 
     @property
     def total_mass_kg(self) -> float:
@@ -131,15 +146,36 @@ class RigidBody:
             )
         self.set_payload(self._payload_kg, self._mount)
 
-    # -- dynamics (Eq 3.1) --------------------------------------------------
+    def set_mass_matrix_scale(self, scale: float) -> None:
+        """Scale the joint-space mass matrix: ``M' = s M`` (hence ``C' = s C``,
+        the Christoffel symbols being linear in M), gravity G unchanged.
+
+        This is how a model gets the inertia values of thesis Table 4.1 (e.g.
+        0.01 kg m^2 for the Grub, below its bare link's 0.047) while keeping
+        the gravity of its links: no mass distribution has that pair. Every
+        dynamics method of this class follows ``s``; payload and link changes
+        keep it. Mutates this instance (see :meth:`ArmModel.with_mass_matrix_scale`
+        for a copy).
+
+        Raises:
+            ValueError: ``scale`` not finite or not > 0.
+        """
+        s = float(scale)
+        if not (math.isfinite(s) and s > 0.0):
+            raise ValueError(f"mass-matrix scale must be finite and > 0, got {scale!r}")
+        self._mm_scale = s
+
+    # -- dynamics (Eq 3.1, with M and C scaled by s) ------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """M(q), shape (n, n), symmetric positive definite, kg m^2."""
+        """s M(q), shape (n, n), symmetric positive definite, kg m^2."""
         # Pinocchio 4's Python binding returns the full symmetric matrix (tested).
-        return pin.crba(self.model, self.data, q).copy()
+        m = pin.crba(self.model, self.data, q).copy()
+        return m if self._mm_scale == 1.0 else m * self._mm_scale
 
     def coriolis_matrix(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        """C(q, qd), shape (n, n), with Mdot - 2C skew-symmetric (Christoffel form)."""
-        return pin.computeCoriolisMatrix(self.model, self.data, q, qd).copy()
+        """s C(q, qd), shape (n, n), with Mdot - 2C skew-symmetric (Christoffel form)."""
+        c = pin.computeCoriolisMatrix(self.model, self.data, q, qd).copy()
+        return c if self._mm_scale == 1.0 else c * self._mm_scale
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """G(q), shape (n,), N m: the joint torques gravity demands (tau = G holds still)."""
@@ -150,28 +186,53 @@ class RigidBody:
         return float(pin.computePotentialEnergy(self.model, self.data, q))
 
     def kinetic_energy(self, q: np.ndarray, qd: np.ndarray) -> float:
-        """0.5 qd^T M(q) qd, J."""
-        return float(pin.computeKineticEnergy(self.model, self.data, q, qd))
+        """0.5 qd^T s M(q) qd, J (with G unchanged, ``s T + V`` is what the
+        scaled dynamics conserve)."""
+        return self._mm_scale * float(pin.computeKineticEnergy(self.model, self.data, q, qd))
+
+    def _equivalent_torque(self, q: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """tau' = (tau - G)/s + G: the torque under which the unscaled body
+        accelerates as the scaled one does under tau, since
+        (sM)^-1 (tau - sC qd - G) = M^-1 (tau' - C qd - G)."""
+        g = self.gravity(q)
+        return (np.asarray(tau, dtype=float) - g) / self._mm_scale + g
 
     def forward_dynamics(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """qdd = M(q)^-1 (tau - C(q, qd) qd - G(q)) by the articulated-body algorithm."""
+        """qdd = (s M(q))^-1 (tau - s C(q, qd) qd - G(q)) by the articulated-body
+        algorithm (at the equivalent torque when s != 1)."""
+        if self._mm_scale != 1.0:
+            tau = self._equivalent_torque(q, tau)
         return pin.aba(self.model, self.data, q, qd, tau)
 
     def forward_dynamics_derivatives(
         self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Analytic d qdd/dq, d qdd/dqd and M(q)^-1 of :meth:`forward_dynamics`
-        (Pinocchio's ABA derivatives), each (n, n), for a fixed ``tau``."""
-        ddq_dq, ddq_dv, minv = pin.computeABADerivatives(self.model, self.data, q, qd, tau)
-        return ddq_dq.copy(), ddq_dv.copy(), minv.copy()
+        """Analytic d qdd/dq, d qdd/dqd and d qdd/dtau = (s M(q))^-1 of
+        :meth:`forward_dynamics` (Pinocchio's ABA derivatives), each (n, n),
+        for a fixed ``tau``.
+
+        With s != 1 the ABA runs at tau' = (tau - G(q))/s + G(q), which
+        depends on q: d qdd/dq = ABA_dq(tau') + M^-1 (1 - 1/s) dG/dq, while
+        d qdd/dqd = ABA_dqd(tau') and d qdd/dtau = M^-1 / s.
+        """
+        s = self._mm_scale
+        if s == 1.0:
+            ddq_dq, ddq_dv, minv = pin.computeABADerivatives(self.model, self.data, q, qd, tau)
+            return ddq_dq.copy(), ddq_dv.copy(), minv.copy()
+        tau_eq = self._equivalent_torque(q, tau)
+        dtau_eq_dq = (1.0 - 1.0 / s) * self.gravity_derivative(q)
+        ddq_dq, ddq_dv, minv = pin.computeABADerivatives(self.model, self.data, q, qd, tau_eq)
+        minv = minv.copy()
+        return ddq_dq + minv @ dtau_eq_dq, ddq_dv.copy(), minv / s
 
     def gravity_derivative(self, q: np.ndarray) -> np.ndarray:
         """dG/dq, (n, n), N m / rad."""
         return pin.computeGeneralizedGravityDerivatives(self.model, self.data, q).copy()
 
     def mass_matrix_inverse(self, q: np.ndarray) -> np.ndarray:
-        """M(q)^-1, (n, n), symmetric (Pinocchio's O(n^2) algorithm)."""
-        return pin.computeMinverse(self.model, self.data, q).copy()
+        """(s M(q))^-1, (n, n), symmetric (Pinocchio's O(n^2) algorithm)."""
+        minv = pin.computeMinverse(self.model, self.data, q).copy()
+        return minv if self._mm_scale == 1.0 else minv / self._mm_scale
 
     def frame_position(self, q: np.ndarray, frame: str) -> np.ndarray:
         """World position of a URDF frame (or joint), m."""

@@ -6,7 +6,9 @@ and checks that the joint angle reported by the REST API follows; then stops
 the console with SIGINT and checks that it exits cleanly and frees both ports.
 Under CT-MPC (the default), moves a gain slider and starts a step goal from the
 viser GUI and checks that the API sees the new gain and that the arm follows
-the goal. Screenshots of the 3D view land in test-artifacts/console.png and
+the goal; then selects MRAC/MPC, attaches 1 lb from the operator page and
+switches the adaptive law in viser's Adaptation folder.
+Screenshots of the 3D view land in test-artifacts/console.png and
 test-artifacts/console-mpc.png.
 """
 
@@ -228,6 +230,20 @@ def test_operator_tunes_mpc_and_steps_the_arm_from_the_browser(chromium, start_s
             wait_until(lambda: get_json(f"{api}/api/controller")["active"] == "integrator", "the integrator")
             frame.get_by_role("button", name="Stop", exact=True).click()
             wait_until(lambda: not get_json(f"{api}/api/goal")["running"], "the goal to stop")
+            assert get_json(f"{api}/api/controller")["faults"] == 0
+
+            # Adaptation: MRAC/MPC from the Controller dropdown, 1 lb from the operator page's
+            # payload buttons, then the law switched live in the (folded) Adaptation folder.
+            choose(frame, "Controller", "mrac-mpc")
+            state = wait_until(lambda: (s := get_json(f"{api}/api/state"))["theta"] is not None and s, "theta")
+            assert [len(link) for link in state["theta"]] == [6, 2, 10, 10]  # Eq 4.15's regressor
+            page.locator("#payload-buttons button", has_text="1 lb").click()
+            wait_until(lambda: get_json(f"{api}/api/state")["payload_kg"] == pytest.approx(0.45359237),
+                       "1 lb on the arm")
+            page.locator("#payload-buttons button.active", has_text="1 lb").wait_for(timeout=10_000)
+            frame.get_by_text("Adaptation", exact=True).click()
+            choose(frame, "Adaptive law", "composite-mpc")
+            wait_until(lambda: get_json(f"{api}/api/state")["adaptive_law"] == "composite-mpc", "the composite law")
             assert get_json(f"{api}/api/controller")["faults"] == 0
         finally:
             page.close()

@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 from conftest import assert_refused, wait_until
 
 from console.app import create_app
-from console.control import CONTROL_MODES, ControlSpec, build_controller
+from console.control import GRUB_ONLY_MODES, ControlSpec, build_controller, control_modes
 from console.goal import build_steps
 from console.runtime import Runtime
 from controllers.gains import MPCWeights, PressureMPCWeights
@@ -74,7 +74,9 @@ def test_the_console_starts_in_ct_mpc_and_reports_it(kl) -> None:
     assert state["step_time_us"] is not None and state["step_time_us"] > 0.0
     ctl = client.get("/api/controller").json()
     assert ctl["name"] == ctl["active"] == "ct-mpc"
-    assert ctl["known"] == list(CONTROL_MODES) == client.get("/api/controllers").json()
+    assert ctl["known"] == list(control_modes("king-louie")) == client.get("/api/controllers").json()
+    assert {"mrac-mpc", "mrac-direct", "composite-mpc"} <= set(ctl["known"])  # adaptive on every plant
+    assert not set(GRUB_ONLY_MODES) & set(ctl["known"])  # the inertia estimators are the Grub's
     assert (ctl["rate_hz"], ctl["horizon"]) == (300.0, 35)  # thesis: King Louie at 300 Hz, T_c = 35
     assert ctl["faults"] == 0 and ctl["last_fault"] is None
 
@@ -87,7 +89,7 @@ def test_controller_switch_via_the_api_and_unknown_names_are_refused(kl) -> None
         assert response.json()["name"] == name
         wait_until(lambda: (s := rt.snapshot().control).mode == name and s.ticks > 3, f"{name} to tick")
     detail = assert_refused(client.put("/api/controller", json={"name": "pid"}), "pid")
-    for name in CONTROL_MODES:
+    for name in control_modes("king-louie"):
         assert name in detail  # lists the known ones
     assert client.get("/api/controller").json()["name"] == "ct-mpc"
     ticks = rt.snapshot().control.ticks

@@ -1,4 +1,5 @@
-// softarm operator page: polls /api/health, /api/state and /api/controller and embeds the viser view.
+// softarm operator page: polls /api/health, /api/state and /api/controller, embeds the viser view,
+// and attaches payloads (PUT /api/payload).
 "use strict";
 
 const POLL_MS = 500;
@@ -50,15 +51,13 @@ async function loadJointNames(plant) {
 
 const deg = (rad) => (rad === null || rad === undefined ? "\u2013" : fmt((rad * 180) / Math.PI, 1));
 
-function showJoints(qRad, goalRad) {
+function showJoints(qRad, goalRad, refRad) {
   const body = $("joints");
   if (body.rows.length !== qRad.length) {
     body.replaceChildren();
     qRad.forEach(() => {
       const row = body.insertRow();
-      row.insertCell();
-      row.insertCell();
-      row.insertCell();
+      for (let c = 0; c < 4; c += 1) row.insertCell();
     });
   }
   qRad.forEach((q, i) => {
@@ -66,8 +65,45 @@ function showJoints(qRad, goalRad) {
     cells[0].textContent = jointNames.names[i] || `J${i + 1}`;
     cells[1].textContent = deg(q);
     cells[2].textContent = deg(goalRad[i]);
+    cells[3].textContent = refRad ? deg(refRad[i]) : "\u2013";
   });
 }
+
+function showAdaptation(state) {
+  $("adaptive-law").textContent = state.adaptive_law || "not adaptive";
+  const omega = state.omega_rad_s2;
+  $("omega").textContent = omega ? fmt(Math.max(0, ...omega.map((v) => Math.abs(v || 0))), 2) : "\u2013";
+}
+
+function showPayload(kg) {
+  const lb = kg / 0.45359237;
+  document.querySelectorAll("#payload-buttons button").forEach((button) => {
+    button.classList.toggle("active", Math.abs(Number(button.dataset.lb) - lb) < 1e-6);
+  });
+}
+
+async function setPayload(lb) {
+  const error = $("payload-error");
+  try {
+    const response = await fetch("/api/payload", {
+      method: "PUT",
+      headers: { "content-type": "application/json" },
+      body: JSON.stringify({ lb }),
+    });
+    const body = await response.json();
+    if (!response.ok) throw new Error(body.detail || `HTTP ${response.status}`);
+    error.hidden = true;
+    error.textContent = "";
+    showPayload(body.payload_kg);
+  } catch (err) {
+    error.hidden = false;
+    error.textContent = `payload refused: ${err.message}`;
+  }
+}
+
+document.querySelectorAll("#payload-buttons button").forEach((button) => {
+  button.addEventListener("click", () => setPayload(Number(button.dataset.lb)));
+});
 
 function showController(ctl) {
   $("controller").textContent = ctl.name;
@@ -99,7 +135,9 @@ async function poll() {
     $("rtf").textContent = fmt(health.real_time_factor, 2);
     $("payload").textContent = fmt(state.payload_kg, 2);
     $("faults").textContent = state.faults.length ? state.faults.join(", ") : "none";
-    showJoints(state.q_rad, state.q_goal_rad);
+    showJoints(state.q_rad, state.q_goal_rad, state.q_ref_rad);
+    showAdaptation(state);
+    showPayload(state.payload_kg);
     showController(ctl);
     if (health.status === "ok") setConnection("running", "ok");
     else setConnection(health.status, "wait");

@@ -16,6 +16,7 @@ thesis's numbers.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -30,10 +31,13 @@ import plant
 from console.experiments.schema import ControllerSection, Experiment, ExperimentError
 from console.recording import RunArrays, write_run_recording
 from controllers import linearization as lin
+from controllers.adaptive import AdaptiveGains, AdaptiveMPC
+from controllers.inertia import EstimatingMPC
+from controllers.theta import ThetaFileError, load_theta, save_theta
 from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_weights
 from controllers.goals import SineTrajectory, StepSequence
 from controllers.metrics import rms_error_deg, step_metrics
-from controllers.registry import make_controller
+from controllers.registry import ADAPTIVE_NAMES, make_controller
 from plant import Command
 from plant.impedance import ImpedanceArm
 from plant.integrators import rk4_step
@@ -143,26 +147,30 @@ def _weights(section: ControllerSection, model: plant.ArmModel, joints: tuple[in
 # -- closed loop -------------------------------------------------------------------------
 
 
-def simulate_closed_loop(
-    setup: _Setup, section: ControllerSection, progress: Progress | None = None,
-    factors: dict | None = None, duration_s: float | None = None,
-) -> RunArrays:
-    """One controller against the simulated plant for the experiment's duration."""
+def _controller(setup: _Setup, section: ControllerSection, dt: float, horizon: int, factors: dict | None):
+    """The section's controller for the experiment's nominal model."""
     e = setup.experiment
-    rate = section.rate_hz or e.rate_hz
-    horizon = section.horizon or e.horizon
-    dt = 1.0 / rate
+    nominal = setup.nominal
     try:
-        ctl = make_controller(
-            section.name, setup.nominal, dt, horizon,
-            weights=_weights(section, setup.nominal, setup.joints, factors),
+        if section.model_inertia_kg_m2 is not None:
+            nominal = nominal.with_joint_inertia(section.model_inertia_kg_m2)
+        gains = AdaptiveGains(**section.adaptive_gains) if section.adaptive_gains is not None else None
+        regression = setup.true_model if section.regression == "true" else None
+        return make_controller(
+            section.name, nominal, dt, horizon,
+            weights=_weights(section, nominal, setup.joints, factors),
             joints=setup.joints, backend=e.backend, options=dict(section.options),
+            adaptive_gains=gains, regressor=section.regressor, regression_model=regression,
         )
     except (ValueError, TypeError) as err:
-        raise ExperimentError(f"controllers.{section.name}: {err}") from None
-    sim = SimulatedPlant(setup.true_model, _sim_config(e), seed=e.seed)
+        raise ExperimentError(f"controllers.{section.display}: {err}") from None
+
+
+def _run_loop(
+    ctl, sim: SimulatedPlant, goal, n_ticks: int, dt: float, progress: Progress | None, label: str
+) -> RunArrays:
+    """Tick ``ctl`` against ``sim`` for ``n_ticks`` control periods, recording everything."""
     ctl.reset(sim.u)
-    n_ticks = int(round((duration_s or e.duration_s) * rate))
     info = sim.info
     n, nu = info.n_joints, info.n_inputs
     pneumatic = info.input_kind == plant.InputKind.PRESSURE
@@ -172,12 +180,21 @@ def simulate_closed_loop(
         u=np.empty((n_ticks, nu)), q_goal_rad=np.empty((n_ticks, n)), step_time_s=np.empty(n_ticks),
         qp_time_s=np.empty(n_ticks), fallbacks=np.empty(n_ticks, int),
     )
+    adaptive = isinstance(ctl, AdaptiveMPC)
+    estimating = isinstance(ctl, EstimatingMPC)
+    if adaptive:
+        k_links = len(ctl.joints)
+        arrays.q_ref_rad = np.empty((n_ticks, k_links))
+        arrays.omega_rad_s2 = np.empty((n_ticks, k_links))
+        arrays.theta = np.empty((n_ticks, ctl.parameters().size))
+    if estimating:
+        arrays.inertia_kg_m2 = np.empty(n_ticks)
     every = max(1, n_ticks // 100)
     for k in range(n_ticks):
         t_tick = k * dt
         sim.advance_to(t_tick)
         m = sim.read()
-        q_goal = setup.goal(t_tick)
+        q_goal = goal(t_tick)
         t0 = time.perf_counter()
         out = ctl.step(m.x, q_goal)
         arrays.step_time_s[k] = time.perf_counter() - t0
@@ -188,9 +205,52 @@ def simulate_closed_loop(
         arrays.u[k], arrays.q_goal_rad[k] = out.u, q_goal
         arrays.qp_time_s[k] = out.plan.solver_time_s
         arrays.fallbacks[k] = int(out.plan.fallback.sum())
+        if adaptive:
+            tel = ctl.telemetry
+            arrays.q_ref_rad[k], arrays.omega_rad_s2[k], arrays.theta[k] = tel.q_ref_rad, tel.omega_rad_s2, tel.theta
+        if estimating:
+            arrays.inertia_kg_m2[k] = ctl.estimate_kg_m2
         if progress and (k % every == 0 or k == n_ticks - 1):
-            progress(section.display, k + 1, n_ticks)
+            progress(label, k + 1, n_ticks)
     return arrays
+
+
+def simulate_closed_loop(
+    setup: _Setup, section: ControllerSection, progress: Progress | None = None,
+    factors: dict | None = None, duration_s: float | None = None, controller=None,
+) -> RunArrays:
+    """One controller against the simulated plant for the experiment's duration
+    (``controller``: an already built one, e.g. one whose theta was warmed up)."""
+    e = setup.experiment
+    rate = section.rate_hz or e.rate_hz
+    horizon = section.horizon or e.horizon
+    dt = 1.0 / rate
+    ctl = controller or _controller(setup, section, dt, horizon, factors)
+    if isinstance(ctl, AdaptiveMPC):
+        ctl.reference_passthrough = e.goal.kind == "sine"  # thesis: q_ref = q_goal for sines
+    sim = SimulatedPlant(setup.true_model, _sim_config(e), seed=e.seed)
+    n_ticks = int(round((duration_s or e.duration_s) * rate))
+    return _run_loop(ctl, sim, setup.goal, n_ticks, dt, progress, section.display)
+
+
+def warm_up_theta(setup: _Setup, section: ControllerSection, out_dir: Path, progress: Progress | None = None):
+    """theta_{m=0} (Sec 4.2.3): the adaptive controller run for
+    ``adaptation.warmup_s`` on the arm without payload, the same goal script
+    repeated; returns the controller (theta settled) and the saved file."""
+    e = setup.experiment
+    rate = section.rate_hz or e.rate_hz
+    dt = 1.0 / rate
+    ctl = _controller(setup, section, dt, section.horizon or e.horizon, None)
+    ctl.reference_passthrough = e.goal.kind == "sine"
+    bare = setup.true_model.with_payload(0.0)
+    config = dataclasses.replace(_sim_config(e), payload_schedule=())
+    sim = SimulatedPlant(bare, config, seed=e.seed + 1)
+    warmup = e.adaptation.warmup_s
+    repeats = e.goal.model_copy(update={"n_steps": max(e.goal.n_steps, math.ceil(warmup / e.goal.hold_s) + 1)})
+    goal = _goal(e.model_copy(update={"goal": repeats}), setup.true_model.n_joints, setup.joints)
+    _run_loop(ctl, sim, goal, int(round(warmup * rate)), dt, progress, f"theta_m=0 {section.display}")
+    path = save_theta(out_dir / f"theta-m0-{_slug(section.display)}.json", ctl, e.plant.name)
+    return ctl, path
 
 
 def _tune(setup: _Setup, section: ControllerSection, progress: Progress | None) -> tuple[dict, list[dict]]:
@@ -215,6 +275,92 @@ def _tune(setup: _Setup, section: ControllerSection, progress: Progress | None) 
             progress(f"tune {section.display}", k + 1, len(candidates))
     best = min(trials, key=lambda t: t[tuning.objective])
     return best["factors"], trials
+
+
+def _starting_controller(
+    setup: _Setup, section: ControllerSection, out_dir: Path, progress: Progress | None, factors: dict | None
+):
+    """The section's controller and where its theta came from: an adaptive
+    controller starts from theta_{m=0}, warmed up here or loaded from
+    ``adaptation.theta_file``, when the experiment asks for it."""
+    e = setup.experiment
+    dt, horizon = 1.0 / (section.rate_hz or e.rate_hz), section.horizon or e.horizon
+    if section.name not in ADAPTIVE_NAMES or not (e.adaptation.warmup_s or e.adaptation.theta_file):
+        return _controller(setup, section, dt, horizon, factors), None
+    if factors:
+        raise ExperimentError(f"controllers.{section.display}: tuning an adaptive controller's weights is not offered")
+    if e.adaptation.theta_file:
+        ctl = _controller(setup, section, dt, horizon, None)
+        try:
+            load_theta(Path(e.adaptation.theta_file), ctl, e.plant.name)
+        except ThetaFileError as err:
+            raise ExperimentError(f"adaptation.theta_file: {err}") from None
+        return ctl, str(e.adaptation.theta_file)
+    ctl, path = warm_up_theta(setup, section, out_dir, progress)
+    return ctl, path.name
+
+
+def _adaptive_names(setup: _Setup, ctl) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    if not isinstance(ctl, AdaptiveMPC):
+        return (), ()
+    links = tuple(f"link {j + 1}" for j in ctl.joints)
+    names = tuple(f"link {j + 1} {el}" for j, layout in zip(ctl.joints, ctl.parameter_layout()) for el in layout)
+    return links, names
+
+
+def settling_time(t_s: np.ndarray, values: np.ndarray, fraction: float = 0.05) -> float:
+    """The time after which ``values`` (N, k) stays within ``fraction`` of its
+    final value, in norm: ||v(t) - v_end|| <= fraction ||v_end|| (0 when it
+    always was; NaN when v_end is 0)."""
+    end = values[-1]
+    scale = float(np.linalg.norm(end))
+    if scale == 0.0:
+        return math.nan
+    outside = np.flatnonzero(np.linalg.norm(values - end, axis=1) > fraction * scale)
+    return float(t_s[outside[-1] + 1] - t_s[0]) if outside.size else 0.0
+
+
+def _adaptation_summary(setup: _Setup, ctl, arrays: RunArrays, theta_start: str | None) -> dict:
+    """theta's settling per link (5% of its final value, from the run's start),
+    and the final Omega (Sec 4.2.3: "the adaptive parameters require several
+    minutes to settle")."""
+    links = {}
+    layout = ctl.parameter_layout()
+    bounds = np.concatenate([[0], np.cumsum([len(link) for link in layout])])
+    for k, j in enumerate(ctl.joints):
+        seg = slice(int(bounds[k]), int(bounds[k + 1]))
+        settle = settling_time(arrays.t_s, arrays.theta[:, seg])
+        links[str(j + 1)] = {
+            "theta_settling_5pct_s": None if math.isnan(settle) else settle,
+            "theta_final": arrays.theta[-1, seg].tolist(),
+            "omega_final_rad_s2": float(arrays.omega_rad_s2[-1, k]),
+            "parameters": list(layout[k]),
+        }
+    settles = [v["theta_settling_5pct_s"] for v in links.values() if v["theta_settling_5pct_s"] is not None]
+    # theta cycles with the goal (Sec 4.2.3: "cyclical behavior"); what it returns to at
+    # the end of each hold is the slow part: when does that settle?
+    changes = np.flatnonzero(np.any(np.diff(arrays.q_goal_rad, axis=0) != 0, axis=1))
+    at_holds = np.concatenate([changes, [len(arrays.t_s) - 1]])
+    hold_settle = settling_time(arrays.t_s[at_holds], arrays.theta[at_holds]) if len(at_holds) > 1 else math.nan
+    return {"law": ctl.law, "theta_start": theta_start, "links": links,
+            "theta_settling_5pct_s": max(settles) if settles else None,
+            "theta_end_of_hold_settling_5pct_s": None if math.isnan(hold_settle) else hold_settle}
+
+
+def _estimator_summary(setup: _Setup, arrays: RunArrays) -> dict:
+    """Final estimate and the time after which it stays within 5% of the true
+    inertia (Fig 4.1; the truth changes with a payload schedule: the final one)."""
+    truth = float(setup.true_model.mass_matrix(np.zeros(setup.true_model.n_joints))[0, 0])
+    est = arrays.inertia_kg_m2
+    outside = np.flatnonzero(np.abs(est - truth) > 0.05 * truth)
+    if not outside.size:
+        within = 0.0
+    elif outside[-1] + 1 < len(est):
+        within = float(arrays.t_s[outside[-1] + 1])
+    else:
+        within = None
+    return {"true_kg_m2": truth, "initial_kg_m2": float(est[0]), "final_kg_m2": float(est[-1]),
+            "time_to_within_5pct_s": within}
 
 
 def _run_metrics(setup: _Setup, section: ControllerSection, arrays: RunArrays, recording: str | None) -> dict:
@@ -430,15 +576,23 @@ def run_experiment(experiment: Experiment, out_dir: Path, progress: Progress | N
                 tuned = section.model_copy(update={"label": f"{section.display} tuned"})
                 plan.append((tuned, factors, trials))
         for section, factors, trials in plan:
-            arrays = simulate_closed_loop(setup, section, progress, factors)
+            ctl, theta_start = _starting_controller(setup, section, out_dir, progress, factors)
+            arrays = simulate_closed_loop(setup, section, progress, factors, controller=ctl)
             recording = None
             if record:
                 path = out_dir / f"{_slug(section.display)}.rrd"
                 meta = {"experiment": experiment.name, "controller": section.name, "label": section.display,
-                        "plant": experiment.plant.name, "seed": experiment.seed, "weight_factors": factors}
-                write_run_recording(path, arrays, setup.true_model.joint_names, setup.true_model.input_names, meta)
+                        "plant": experiment.plant.name, "seed": experiment.seed, "weight_factors": factors,
+                        "theta_start": theta_start}
+                links, names = _adaptive_names(setup, ctl)
+                write_run_recording(path, arrays, setup.true_model.joint_names, setup.true_model.input_names, meta,
+                                    links, names)
                 recording = path.name
             doc_run = _run_metrics(setup, section, arrays, recording)
+            if arrays.theta is not None:
+                doc_run["adaptation"] = _adaptation_summary(setup, ctl, arrays, theta_start)
+            if arrays.inertia_kg_m2 is not None:
+                doc_run["estimator"] = _estimator_summary(setup, arrays)
             if experiment.report.end_effector:
                 doc_run["end_effector"], dist = _end_effector(setup, arrays)
                 ee_series.append((section.display, arrays.t_s, dist))
@@ -449,7 +603,8 @@ def run_experiment(experiment: Experiment, out_dir: Path, progress: Progress | N
         _plot_responses(out_dir / "responses.png", setup, runs)
         if ee_series:
             _plot_end_effector(out_dir / "end_effector.png", setup, ee_series)
-        doc = {"experiment": experiment.name, "plant": experiment.plant.name, "kind": experiment.kind, "runs": docs}
+        doc = {"experiment": experiment.name, "plant": experiment.plant.name, "kind": experiment.kind,
+               "goal_kind": experiment.goal.kind, "runs": docs}
     doc["description"] = experiment.description
     doc["thesis"] = experiment.thesis.model_dump()
     (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2))
@@ -480,7 +635,13 @@ def _fmt(v: Any) -> str:
 
 def format_table(doc: dict) -> str:
     """Our metrics per run and link, the thesis's beside them as 'ours (thesis)'."""
-    thesis = {(r["controller"], r["link"], r["metric"]): r["value"] for r in doc.get("thesis", {}).get("rows", [])}
+    payload = doc["runs"][0]["payload_kg"] if doc.get("runs") else None
+    thesis = {
+        (r["controller"], r["link"], r["metric"]): r["value"]
+        for r in doc.get("thesis", {}).get("rows", [])
+        if (r.get("payload_kg") is None or payload is None or abs(r["payload_kg"] - payload) < 0.01)
+        and (r.get("goal") is None or r["goal"] == doc.get("goal_kind"))
+    }
     lines = [f"{doc['experiment']} on {doc['plant']}" + (f"  [thesis: {doc['thesis']['source']}]" if thesis else "")]
     if doc.get("predictions"):
         lines.append(f"{'method':8}{'start (s)':>10}  " + "  ".join(f"link {k}: max / end err (deg)" for k in doc["predictions"][0]["links"]))
@@ -496,11 +657,33 @@ def format_table(doc: dict) -> str:
         for link, m in r["links"].items():
             cells = []
             for key, _ in present:
-                ref = thesis.get((r["controller"], int(link), key))
+                ref = thesis.get((r["label"], int(link), key), thesis.get((r["controller"], int(link), key)))
                 cell = _fmt(m.get(key)) + (f" ({_fmt(ref)})" if ref is not None else "")
                 cells.append(f"{cell:>22}")
             st = r["solve_time_us"]
             lines.append(f"{r['label']:{width}}{link:>5}  " + "".join(cells) + f"{st['median']:>13.0f} / {st['p99']:<7.0f}")
+    for r in doc["runs"]:
+        if "estimator" in r:
+            est = r["estimator"]
+            within = est["time_to_within_5pct_s"]
+            lines.append(
+                f"{r['label']}: inertia {est['initial_kg_m2']:.4f} -> {est['final_kg_m2']:.4f} kg m^2 "
+                f"(true {est['true_kg_m2']:.4f}); within 5% from "
+                + (f"{within:.2f} s" if within is not None else "never")
+            )
+        if "adaptation" in r:
+            ad = r["adaptation"]
+            settle = ad["theta_settling_5pct_s"]
+            per_link = ", ".join(
+                f"link {k}: " + ("-" if v["theta_settling_5pct_s"] is None else f"{v['theta_settling_5pct_s']:.1f} s")
+                for k, v in ad["links"].items()
+            )
+            holds = ad.get("theta_end_of_hold_settling_5pct_s")
+            lines.append(
+                f"{r['label']}: theta settles (5%) in " + ("-" if settle is None else f"{settle:.1f} s")
+                + f" ({per_link}); its end-of-hold values in " + ("-" if holds is None else f"{holds:.1f} s")
+                + (f"; started from {ad['theta_start']}" if ad["theta_start"] else "")
+            )
     if doc.get("thesis", {}).get("note"):
         lines.append(f"note: {doc['thesis']['note']}")
     return "\n".join(lines)

@@ -94,7 +94,19 @@ class GoalSection(_Section):
 
 
 class ControllerSection(_Section):
-    """One controller to run; weights are per controlled link (a scalar is broadcast)."""
+    """One controller to run; weights are per controlled link (a scalar is broadcast).
+
+    Adaptive controllers (``mrac-mpc``, ``mrac-direct``, ``composite-mpc``)
+    take scalar gains in ``options`` (``gamma``, ``sigma``, ``alpha_ref``,
+    ...), or all of them per link and element in ``adaptive_gains`` (the
+    fields of :class:`controllers.adaptive.AdaptiveGains`), and a regressor
+    layout per controlled link in ``regressor`` (Eq 4.14 / 4.15 by default).
+    ``model_inertia_kg_m2`` fixes the joint inertia of this controller's
+    model (1-DoF plants, Table 4.1). The estimators (``ls-mpc``, ``rls-mpc``,
+    ``mhe-mpc``) form Eq 4.1's right-hand side with the gravity of the
+    ``regression`` model: ``nominal`` (the controller's model) or ``true``
+    (the simulated arm's, payload included, as the thesis's simulation).
+    """
 
     name: str
     label: str | None = None
@@ -103,6 +115,10 @@ class ControllerSection(_Section):
     rate_hz: Positive | None = None
     horizon: Annotated[int, Field(ge=1, le=500)] | None = None
     tune: bool = True  # take part in [tuning] when it is on
+    adaptive_gains: dict[str, Any] | None = None
+    regressor: tuple[tuple[str, ...], ...] | None = None
+    model_inertia_kg_m2: Positive | None = None
+    regression: Literal["nominal", "true"] = "nominal"
 
     @property
     def display(self) -> str:
@@ -124,14 +140,26 @@ class TuningSection(_Section):
     seed: Annotated[int, Field(ge=0)] = 0
 
 
+class AdaptationSection(_Section):
+    """theta_{m=0} (Sec 4.2.3): before its run, every adaptive controller runs
+    ``warmup_s`` on the arm without payload under the same goal script, its
+    theta is saved next to the outputs (``theta-m0-<label>.json``) and the run
+    starts from it; or every adaptive run starts from ``theta_file``."""
+
+    warmup_s: NonNegative = 0.0
+    theta_file: str | None = None
+
+
 class ThesisRow(_Section):
-    """A number the thesis reports, printed beside ours."""
+    """A number the thesis reports, printed beside ours; ``controller`` is a
+    run's label or, failing that, its controller name."""
 
     controller: str
     link: Annotated[int, Field(ge=1)]
     metric: str
     value: Finite
-    payload_kg: NonNegative | None = None
+    payload_kg: NonNegative | None = None  # shown only when the experiment's payload is this
+    goal: Literal["steps", "sine"] | None = None  # shown only for this goal kind
 
 
 class ThesisSection(_Section):
@@ -174,6 +202,7 @@ class Experiment(_Section):
     controllers: tuple[ControllerSection, ...] = ()
     model_accuracy: ModelAccuracySection = ModelAccuracySection()
     tuning: TuningSection = TuningSection()
+    adaptation: AdaptationSection = AdaptationSection()
     report: ReportSection = ReportSection()
     thesis: ThesisSection = ThesisSection()
 
