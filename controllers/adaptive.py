@@ -57,6 +57,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from controllers.linearization import LinearModel, discretize, joint_indices
 from controllers.mpc import ControlOutput, LinearizedMPC
 from controllers.regressor import Regressor, default_layout, prediction_layout
+from plant.pneumatic import PneumaticArm
 
 __all__ = [
     "ADAPTIVE_LAWS",
@@ -188,10 +189,9 @@ class PredictionErrorLaw:
     tick) so that -theta_pe . Phi_pe,k ~= delta_k, i.e. Omega_pe = theta_pe .
     Phi_pe cancels what the model misses (the convention of Eq 4.8: the model
     sees d - Omega). Phi_pe is each link's own acceleration terms (its row of
-    A times the states, and its gravity, :func:`prediction_layout`): a
-    payload scales them all (M grows) and adds gravity, so theta_pe has a
-    constant to converge to, which Eq 4.15's short columns (link 2: two
-    elements) do not offer. This is the prediction-error half of composite adaptation
+    A times its states, and its gravity, :func:`prediction_layout`), which a
+    payload scales (M grows) and adds to (gravity); Eq 4.15's column for
+    link 2 has only two elements. This is the prediction-error half of composite adaptation
     (Slotine and Li); the tracking-error half is Eq 4.11, kept as the thesis
     has it. The covariance is reset to its initial value when its trace
     would exceed it (bounded, no wind-up without excitation).
@@ -406,7 +406,8 @@ class AdaptiveMPC:
             self._q_ref = q.copy() if not self.reference_passthrough else q_goal.copy()
         u_now = mpc.u_applied if mpc.u_applied is not None else model.rest_input()
         linear = mpc.continuous_model(x, u_now)
-        phi = reg.evaluate(model, x, linear.A)
+        g_accel = self._gravity_accel(linear.c) if mpc.method != "ts" else None
+        phi = reg.evaluate(model, x, linear.A, g_accel)
         if not np.all(np.isfinite(phi)):
             phi = np.nan_to_num(phi, nan=0.0, posinf=0.0, neginf=0.0)
 
@@ -420,7 +421,7 @@ class AdaptiveMPC:
             self._learn_from_prediction(x, joints, n)
         omega = reg.per_link_sum(self.theta * phi) if self.law != "none" else np.zeros(len(joints))
         if self.law == "composite-mpc":
-            phi_pe = self._pe.regressor.evaluate(model, x, linear.A)
+            phi_pe = self._pe.regressor.evaluate(model, x, linear.A, g_accel)
             omega = omega + self._pe.omega(phi_pe)
 
         u_target = self._pressure_targets(x, q_goal, joints) if self.law == "composite-mpc" else None
@@ -473,7 +474,7 @@ class AdaptiveMPC:
         xg[plus], xg[minus] = centre, centre
         a_matrix, _, c = model.state_matrices(xg)
         rows = np.asarray(joints)
-        accel = (a_matrix @ xg + c)[rows] - self._omega_at(model, xg, a_matrix)
+        accel = (a_matrix @ xg + c)[rows] - self._omega_at(model, xg, a_matrix, c)
         # d accel / d h_k: A's columns p+_k minus p-_k, and the same through Omega's terms
         jac = a_matrix[np.ix_(rows, plus)] - a_matrix[np.ix_(rows, minus)]
         jac -= self._omega_pressure_jacobian(a_matrix, plus, minus)
@@ -487,9 +488,17 @@ class AdaptiveMPC:
         targets = np.clip(np.column_stack([p_plus + shift, p_minus + shift]), lo, hi)
         return targets if np.all(np.isfinite(targets)) else None
 
-    def _omega_at(self, model, x: np.ndarray, a_matrix: np.ndarray) -> np.ndarray:
-        omega = self.regressor.per_link_sum(self.theta * self.regressor.evaluate(model, x, a_matrix))
-        return omega + self._pe.omega(self._pe.regressor.evaluate(model, x, a_matrix))
+    def _omega_at(self, model, x: np.ndarray, a_matrix: np.ndarray, affine: np.ndarray) -> np.ndarray:
+        g_accel = self._gravity_accel(affine)
+        omega = self.regressor.per_link_sum(self.theta * self.regressor.evaluate(model, x, a_matrix, g_accel))
+        return omega + self._pe.omega(self._pe.regressor.evaluate(model, x, a_matrix, g_accel))
+
+    def _gravity_accel(self, affine: np.ndarray) -> np.ndarray | None:
+        """M^-1 G from the Fixed-State affine term where it is exactly that (the
+        pneumatic arms, Eq 3.13: c = -M^-1 G); None for Baxter, whose affine
+        term is only the gravity its low level misses."""
+        n = self.mpc.model.n_joints
+        return -affine[:n] if isinstance(self.mpc.model, PneumaticArm) else None
 
     def _omega_pressure_jacobian(self, a_matrix: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> np.ndarray:
         """d Omega_i / d h_k for the controlled links i, k (both regressors)."""

@@ -103,7 +103,7 @@ def make_controller(
 
 
 def _adaptive(name, model, dt_s, horizon, weights, joints, backend, options, gains, regressor) -> AdaptiveMPC:
-    known = set(_SCALAR_ADAPTIVE) | {"deadband_deg", "forgetting", "covariance", "prediction_deadband_rad_s2"}
+    known = set(_SCALAR_ADAPTIVE) | (set(AdaptiveGains.model_fields) - {"gamma", "sigma", "alpha_ref"})
     unknown = set(options) - known
     if unknown:
         raise ValueError(f"{name} options are {sorted(known)}, got {sorted(unknown)}")

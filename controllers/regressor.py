@@ -44,7 +44,7 @@ KING_LOUIE_PHI: tuple[tuple[str, ...], ...] = (
     _KL_DISTAL,
 )
 
-_TERM = re.compile(r"^\s*(?:(a|M)\[\s*(\d+)\s*,\s*(\d+)\s*\]|g\[\s*(\d+)\s*\]|(1))\s*$")
+_TERM = re.compile(r"^\s*(?:(a|M)\[\s*(\d+)\s*,\s*(\d+)\s*\]|(g)\[\s*(\d+)\s*\]|(1))\s*$")
 
 
 class RegressorError(ValueError):
@@ -62,14 +62,14 @@ def _parse(text: str, n_joints: int, n_states: int) -> _Term:
     match = _TERM.match(text)
     if not match:
         raise RegressorError(f"regressor element {text!r}: write a[m,n], g[i], M[i,j] or 1 (numbered from 1)")
-    kind, r, c, gi, one = match.groups()
+    kind, r, c, gf, gi, one = match.groups()
     if one:
         return _Term("1", 0, 0)
     if gi:
         i = int(gi)
         if not 1 <= i <= n_joints:
             raise RegressorError(f"regressor element {text!r}: links are 1..{n_joints}")
-        return _Term("g", i - 1, 0)
+        return _Term(gf, i - 1, 0)
     m, n = int(r), int(c)
     limit_r, limit_c = (n_states, n_states) if kind == "a" else (n_joints, n_joints)
     if not (1 <= m <= limit_r and 1 <= n <= limit_c):
@@ -94,9 +94,10 @@ def default_layout(model: ArmModel, joints: Sequence[int]) -> tuple[tuple[str, .
 
 
 def prediction_layout(model: ArmModel, joints: Sequence[int]) -> tuple[tuple[str, ...], ...]:
-    """Each controlled link's own acceleration terms: its row of A times every
-    state of its own (qd_i, q_i and, pneumatic, p+_i, p-_i) and its gravity
-    acceleration g[i] (the composite law's regressor, ours)."""
+    """The composite law's regressor (ours): per controlled link, its own
+    acceleration terms, its row of A times each of its own states (qd_i, q_i
+    and, pneumatic, p+_i, p-_i), and its gravity acceleration g[i]. A payload
+    the model misses scales these (M grows) and adds gravity torque."""
     n = model.n_joints
     per_joint = model.n_states // n
     return tuple(
@@ -132,14 +133,22 @@ class Regressor:
         self._g = np.flatnonzero(kinds == "g"), rows[kinds == "g"]
         self._one = np.flatnonzero(kinds == "1")
         self._needs_dynamics = bool(self._m[0].size or self._g[0].size)
+        self._derivative_index: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
 
     @property
     def n_links(self) -> int:
         return len(self.layout)
 
-    def evaluate(self, model: ArmModel, x: np.ndarray, a_matrix: np.ndarray) -> np.ndarray:
+    def evaluate(
+        self,
+        model: ArmModel,
+        x: np.ndarray,
+        a_matrix: np.ndarray,
+        gravity_accel: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Phi, flat (size,), at state ``x`` with ``a_matrix`` the continuous A
-        (Eq 3.8 / 3.16) at that state."""
+        (Eq 3.8 / 3.16) at that state; ``gravity_accel`` is M^-1 G at x when
+        the caller has it (it saves two rigid-body calls)."""
         phi = np.empty(self.size)
         idx, rows, cols = self._a
         phi[idx] = a_matrix[rows, cols] * x[cols]
@@ -147,7 +156,7 @@ class Regressor:
         if self._needs_dynamics:
             q = x[model.n_joints : 2 * model.n_joints]
             if self._g[0].size:
-                g = model.body.mass_matrix_inverse(q) @ model.gravity(q)  # Baxter: all of it, compensated or not
+                g = gravity_accel if gravity_accel is not None else model.body.mass_matrix_inverse(q) @ model.gravity(q)
                 phi[self._g[0]] = g[self._g[1]]
             if self._m[0].size:
                 mass = model.mass_matrix(q)
@@ -158,11 +167,15 @@ class Regressor:
         """d Phi / d x_s for the given states (size, len(states)) where A does not
         depend on them (the pressures): the a-terms' a_m,n where n is one of
         them, zero for every other element."""
-        out = np.zeros((self.size, len(states)))
-        idx, rows, cols = self._a
-        for k, s in enumerate(np.asarray(states)):
-            hit = cols == s
-            out[idx[hit], k] = a_matrix[rows[hit], cols[hit]]
+        key = tuple(int(s) for s in states)
+        if key not in self._derivative_index:  # which a-terms multiply which of these states, once
+            idx, rows, cols = self._a
+            position = {s: k for k, s in enumerate(key)}
+            hit = np.array([c in position for c in cols], dtype=bool)
+            self._derivative_index[key] = (idx[hit], rows[hit], cols[hit], np.array([position[c] for c in cols[hit]], int))
+        elements, rows, cols, which = self._derivative_index[key]
+        out = np.zeros((self.size, len(key)))
+        out[elements, which] = a_matrix[rows, cols]
         return out
 
     def typical_magnitudes(self, model: ArmModel, samples: int = 256, seed: int = 0) -> np.ndarray:

@@ -236,7 +236,10 @@ def test_operator_tunes_mpc_and_steps_the_arm_from_the_browser(chromium, start_s
             # payload buttons, then the law switched live in the (folded) Adaptation folder.
             choose(frame, "Controller", "mrac-mpc")
             state = wait_until(lambda: (s := get_json(f"{api}/api/state"))["theta"] is not None and s, "theta")
-            assert [len(link) for link in state["theta"]] == [6, 2, 10, 10]  # Eq 4.15's regressor
+            named = get_json(f"{api}/api/theta")["links"]
+            assert [len(link["elements"]) for link in named] == [6, 2, 10, 10]  # Eq 4.15's regressor
+            assert [len(link) for link in state["theta"]] == [len(x["elements"]) + len(x["composite_elements"])
+                                                             for x in named]
             page.locator("#payload-buttons button", has_text="1 lb").click()
             wait_until(lambda: get_json(f"{api}/api/state")["payload_kg"] == pytest.approx(0.45359237),
                        "1 lb on the arm")

@@ -159,8 +159,10 @@ def test_ticks_keep_the_control_rate_in_sim_time() -> None:
     with Runtime("grub") as rt:
         wait_sim_s(rt, 1.0)
     stats = rt.snapshot().control
-    t_s = rt.sim_time_s()
-    scheduled = math.floor(t_s * 300.0 + 1e-9) + 1  # ticks at k / 300 s, k = 0, 1, ...
+    step = round(rt.sim_time_s() / 0.001)
+    # tick k runs at the last physics step at or before k / 300 s, floor(k * 10 / 3): those
+    # due by step S are the k < 0.3 (S + 1)
+    scheduled = math.ceil(0.3 * (step + 1) - 1e-9)
     assert scheduled - 2 <= stats.ticks + stats.skipped_ticks <= scheduled
 
 

@@ -137,3 +137,88 @@ def test_cli_lists_and_reports_bad_input() -> None:
                          capture_output=True, text=True)
     assert bad.returncode == 2
     assert "unknown key 'goal.amplitud_deg'" in bad.stderr
+
+
+# -- Chapter 4 -----------------------------------------------------------------------------
+
+
+def test_the_adaptive_experiments_ship_with_softarm() -> None:
+    for name in ("grub-inertia", "grub-inertia-sweep", "grub-mrac", "king-louie-mrac", "pick-and-place"):
+        assert name in SHIPPED
+
+
+def test_grub_inertia_estimates_reach_the_true_inertia_and_say_when(tmp_path: Path) -> None:
+    """Fig 4.1 shortened: every estimator settles at 0.089 kg m^2 (3 lb at the CoM)."""
+    doc = run_experiment(load_experiment("grub-inertia", ["duration_s=5"]), tmp_path, record=False)
+    by_label = {r["label"]: r["estimator"] for r in doc["runs"]}
+    for label in ("LS", "RLS", "MHE"):
+        est = by_label[label]
+        assert est["initial_kg_m2"] == pytest.approx(0.047, abs=1e-3)
+        assert est["final_kg_m2"] == pytest.approx(est["true_kg_m2"], rel=0.05)
+        assert est["time_to_within_5pct_s"] is not None and est["time_to_within_5pct_s"] < 3.0
+    # the regression needs the payload's gravity: with the nominal model's it is biased
+    assert by_label["RLS, nominal gravity"]["final_kg_m2"] > 2 * by_label["RLS"]["true_kg_m2"]
+    assert (tmp_path / "estimates.png").stat().st_size > 10_000
+    assert "within 5% from" in format_table(doc)
+
+
+def test_an_adaptive_experiment_warms_theta_up_saves_it_and_starts_from_it(tmp_path: Path) -> None:
+    """theta_{m=0}: settled without payload, saved beside the outputs, the run
+    starts from it; the recording holds q_ref and theta; the table shows the
+    thesis's rows for this payload."""
+    experiment = load_experiment(
+        "king-louie-mrac",
+        ["duration_s=2", "adaptation.warmup_s=2", "goal.hold_s=1",
+         'controllers=[{name = "ct-mpc", label = "Nominal"}, {name = "mrac-mpc", label = "MRAC/MPC"}]'],
+    )
+    doc = run_experiment(experiment, tmp_path)
+    mrac = doc["runs"][1]
+    assert "adaptation" in mrac and "adaptation" not in doc["runs"][0]
+    start = mrac["adaptation"]["theta_start"]
+    saved = json.loads((tmp_path / start).read_text())
+    assert saved["plant"] == "king-louie" and saved["regressor"] == [list(c) for c in experiment_layout()]
+    assert any(v != 0.0 for link in saved["theta"] for v in link)  # the warm-up did adapt
+    t, q_ref = read_series(tmp_path / mrac["recording"], "adaptive/q_ref_deg")
+    _, theta = read_series(tmp_path / mrac["recording"], "adaptive/theta")
+    assert q_ref.shape == (len(t), 3) and theta.shape[0] == len(t)
+    # the run started from the saved theta: its first sample is (about) the file's
+    start = 0
+    for link, saved_link in zip(("2", "3", "4"), saved["theta"]):
+        names = mrac["adaptation"]["links"][link]["parameters"]  # theta's elements, then the composite law's
+        first = theta[0, start : start + len(saved_link)]
+        assert np.abs(first - saved_link).max() <= 0.05 * (np.abs(saved_link).max() + 1e-9)
+        start += len(names)
+    assert (tmp_path / "adaptation.png").stat().st_size > 10_000
+    table = format_table(doc)
+    assert "(14.3)" in table  # Table 4.3, nominal, 3 lb, link 2 RMS
+    assert "theta settles" in table
+
+
+def experiment_layout():
+    from controllers.regressor import KING_LOUIE_PHI
+
+    return KING_LOUIE_PHI[1:]
+
+
+def test_a_theta_file_of_another_plant_is_refused_before_the_run(tmp_path: Path) -> None:
+    grub = tmp_path / "grub.json"
+    grub.write_text(json.dumps({"format": "softarm-theta/1", "plant": "grub", "joints": ["grub_joint"],
+                                "regressor": [["g[1]"]], "theta": [[0.1]]}))
+    experiment = load_experiment(
+        "king-louie-mrac", ["duration_s=1", f'adaptation.theta_file="{grub}"', "adaptation.warmup_s=0",
+                            'controllers=[{name = "mrac-mpc"}]'],
+    )
+    with pytest.raises(ExperimentError, match="theta of plant 'grub', not 'king-louie'"):
+        run_experiment(experiment, tmp_path / "out")
+
+
+def test_the_inertia_sweep_fixes_each_controllers_model_inertia(tmp_path: Path) -> None:
+    """Table 4.1's knob: the model's inertia is what the label says, gravity kept."""
+    experiment = load_experiment("grub-inertia-sweep", ["duration_s=1"])
+    from console.experiments.runner import _controller, _setup
+
+    setup = _setup(experiment)
+    for section in experiment.controllers[:4]:
+        ctl = _controller(setup, section, 0.01, 30, None)
+        assert ctl.model.mass_matrix(np.zeros(1))[0, 0] == pytest.approx(section.model_inertia_kg_m2)
+        assert ctl.model.gravity(np.array([0.5])) == pytest.approx(setup.nominal.gravity(np.array([0.5])))

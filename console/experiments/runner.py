@@ -8,7 +8,9 @@ into ``out_dir``:
   metrics, the controller's step time and its solver failures),
 - one ``<label>.rrd`` rerun recording per run,
 - ``responses.png`` (q and q_goal per link, all controllers) and, for
-  ``model-accuracy``, ``predictions.png``.
+  ``model-accuracy``, ``predictions.png``; ``adaptation.png`` (theta over
+  time, Fig 4.5) and ``estimates.png`` (estimated inertia, Fig 4.1) where
+  they apply, and ``theta-m0-<label>.json`` for every warmed-up theta.
 
 It returns the metrics document; :func:`format_table` prints it beside the
 thesis's numbers.
@@ -532,6 +534,49 @@ def _plot_responses(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]]
     plt.close(fig)
 
 
+def _plot_adaptation(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]], docs: list[dict]) -> None:
+    """theta over time, one row per adaptive run and one column per link (Fig 4.5)."""
+    plt = _plt()
+    adaptive = [(label, arr, doc) for (label, arr), doc in zip(runs, docs) if arr.theta is not None]
+    links = setup.experiment.goal.links
+    fig, axes = plt.subplots(len(adaptive), len(links), figsize=(4 * len(links), 2.6 * len(adaptive)),
+                             sharex=True, squeeze=False)
+    for row, (label, arr, doc) in enumerate(adaptive):
+        start = 0
+        for col, link in enumerate(links):
+            names = doc["adaptation"]["links"][str(link)]["parameters"]
+            ax = axes[row, col]
+            ax.plot(arr.t_s, arr.theta[:, start : start + len(names)], lw=1)
+            start += len(names)
+            ax.set_title(f"{label}: link {link}", fontsize=9)
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(f"{setup.experiment.name}: adapted parameters (Fig 4.5)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_estimates(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]]) -> None:
+    """Each estimator's inertia over time against the truth (Fig 4.1)."""
+    plt = _plt()
+    truth = float(setup.true_model.mass_matrix(np.zeros(setup.true_model.n_joints))[0, 0])
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    for label, arr in runs:
+        if arr.inertia_kg_m2 is not None:
+            ax.plot(arr.t_s, arr.inertia_kg_m2, lw=1.3, label=label)
+    ax.axhline(truth, color="k", ls="--", lw=1, label=f"true {truth:.3f}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("inertia (kg m^2)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{setup.experiment.name}: estimated inertia (Fig 4.1)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _plot_predictions(path: Path, t: np.ndarray, q_true_deg, u_deg, predictions, setup: _Setup, dt: float) -> None:
     plt = _plt()
     links = [j + 1 for j in setup.joints]
@@ -601,6 +646,10 @@ def run_experiment(experiment: Experiment, out_dir: Path, progress: Progress | N
             docs.append(doc_run)
             runs.append((section.display, arrays))
         _plot_responses(out_dir / "responses.png", setup, runs)
+        if any(arr.theta is not None for _, arr in runs):
+            _plot_adaptation(out_dir / "adaptation.png", setup, runs, docs)
+        if any(arr.inertia_kg_m2 is not None for _, arr in runs):
+            _plot_estimates(out_dir / "estimates.png", setup, runs)
         if ee_series:
             _plot_end_effector(out_dir / "end_effector.png", setup, ee_series)
         doc = {"experiment": experiment.name, "plant": experiment.plant.name, "kind": experiment.kind,
