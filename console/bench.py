@@ -7,7 +7,10 @@ timed: linearize + discretize + build + solve. Each row reports the median
 and p99 of the step in microseconds, the QP solver's own time (as the solver
 reports it) and the rest (Python, numpy, Pinocchio), and the ratios FS/CT
 and TS/CT of the medians in the same run. The simulator section reports the
-real-time factor (simulated seconds per wall second) per plant.
+real-time factor (simulated seconds per wall second) per plant. The
+adaptation section times the adaptive laws (Ch 4) on King Louie's links 2-4
+with 3 lb unknown, each against plain CT-MPC in the same run, and as a share
+of the 300 Hz control period.
 
 Backends: ``daqp`` is the default path (the QP solver is called only for
 problems whose unconstrained plan breaks a bound); ``daqp!`` and ``osqp!``
@@ -34,7 +37,7 @@ from plant import Command
 from plant.catalog import BAXTER_RIGHT_ARM
 from plant.simulator import SimulatedPlant
 
-__all__ = ["BenchRow", "bench_controllers", "bench_simulator", "run_bench", "format_bench"]
+__all__ = ["BenchRow", "bench_controllers", "bench_adaptive", "bench_simulator", "run_bench", "format_bench"]
 
 
 @dataclass
@@ -109,6 +112,38 @@ def bench_controllers(
     return rows
 
 
+ADAPTIVE_BENCH = ("ct-mpc", "mrac-mpc", "mrac-direct", "composite-mpc")
+
+
+def bench_adaptive(ticks: int = 400) -> list[dict]:
+    """The adaptive controllers' step on King Louie (links 2-4, 300 Hz, T_c = 35),
+    3 lb in the hand unknown to them, 20 deg steps every second."""
+    from controllers.registry import make_controller
+
+    rate = 300.0
+    rows = []
+    for name in ADAPTIVE_BENCH:
+        sim = SimulatedPlant(plant.load_model("king-louie", payload_kg=3 * plant.LB_KG))
+        ctl = make_controller(name, plant.load_model("king-louie"), 1.0 / rate, 35, joints=(1, 2, 3))
+        ctl.reset(sim.u)
+        step = np.empty(ticks)
+        for k in range(ticks):
+            sim.advance_to(k / rate)
+            goal = np.deg2rad([0.0, 20.0, 20.0, 20.0]) * ((k // int(rate)) % 2)
+            x = sim.read().x
+            t0 = time.perf_counter()
+            out = ctl.step(x, goal)
+            step[k] = time.perf_counter() - t0
+            sim.write(Command(out.u))
+        warm = step[ticks // 10 :] * 1e6
+        rows.append({"controller": name, "median_us": float(np.median(warm)), "p99_us": float(np.percentile(warm, 99))})
+    base = rows[0]["median_us"]
+    for r in rows:
+        r["over_ct"] = r["median_us"] / base
+        r["period_pct"] = r["median_us"] / (1e6 / rate) * 100.0
+    return rows
+
+
 def bench_simulator(duration_s: float = 2.0, repeats: int = 5) -> dict[str, dict]:
     """Real-time factor of each plant's simulator: the median of ``repeats`` runs."""
     out = {}
@@ -147,6 +182,7 @@ def run_bench(ticks: int = 400, json_path: Path | None = None, on_row: Callable[
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
         "controllers": [asdict(r) for r in rows],
         "ratios": _ratios(rows),
+        "adaptive": bench_adaptive(ticks),
         "simulator": bench_simulator(),
     }
     if json_path:
@@ -178,6 +214,12 @@ def format_bench(doc: dict) -> str:
         ts = "-" if r["ts_over_ct"] is None else f"{r['ts_over_ct']:.1f}"
         lines.append(f"  {r['plant']:11}{r['joints']:>3} joints {r['backend']:>5}: FS/CT {fs:>6}  TS/CT {ts:>6}")
     lines.append("")
+    if doc.get("adaptive"):
+        lines.append("adaptation on King Louie links 2-4, 3 lb unknown, 300 Hz, T_c = 35 (same run)")
+        for r in doc["adaptive"]:
+            lines.append(f"  {r['controller']:14}{r['median_us']:>8.0f} us median {r['p99_us']:>8.0f} us p99"
+                         f"   x{r['over_ct']:.1f} CT-MPC   {r['period_pct']:.0f}% of the period")
+        lines.append("")
     lines.append("simulator real-time factor (median of runs, 1 kHz RK4)")
     for name, s in doc["simulator"].items():
         lines.append(f"  {name:11} {s['rtf_median']:6.1f}x  (min {s['rtf_min']:.1f}x)")

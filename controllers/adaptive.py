@@ -278,16 +278,16 @@ class AdaptiveMPC:
         self._link_of = self.regressor.link_of_element()
         self.law = "none"
         self.set_law(law)
-        self.gains = gains or default_adaptive_gains(self.regressor.layout, mpc.model.name, law)
-        self.set_gains(self.gains)
+        gains = gains or default_adaptive_gains(self.regressor.layout, mpc.model.name, law)
+        pe_regressor = Regressor(mpc.model, prediction_layout(mpc.model, mpc.joints))
+        self._pe = PredictionErrorLaw(
+            pe_regressor, pe_regressor.typical_magnitudes(mpc.model), gains.forgetting,
+            gains.covariance, gains.prediction_deadband_rad_s2,
+        )
+        self.set_gains(gains)
         self.theta = np.zeros(self.regressor.size)
         self.reference_passthrough = False
         self._q_ref: np.ndarray | None = None
-        pe_regressor = Regressor(mpc.model, prediction_layout(mpc.model, mpc.joints))
-        self._pe = PredictionErrorLaw(
-            pe_regressor, pe_regressor.typical_magnitudes(mpc.model), self.gains.forgetting,
-            self.gains.covariance, self.gains.prediction_deadband_rad_s2,
-        )
         self._pending: tuple[np.ndarray, np.ndarray] | None = None  # (qd_pred of the controlled links, phi)
         n = len(mpc.joints)
         self.telemetry = AdaptiveTelemetry(np.zeros(n), np.zeros(n), self.parameters(), np.zeros(n), np.zeros(n, bool))
@@ -335,11 +335,10 @@ class AdaptiveMPC:
         self._sigma = gains.flat("sigma")
         self._alpha_ref = np.asarray(gains.alpha_ref, dtype=float)
         self._deadband = math.radians(gains.deadband_deg)
-        if hasattr(self, "_pe"):
-            self._pe.forgetting, self._pe.deadband = gains.forgetting, gains.prediction_deadband_rad_s2
-            if gains.covariance != self._pe.covariance:
-                self._pe.covariance = gains.covariance
-                self._pe.reset_covariance()
+        self._pe.forgetting, self._pe.deadband = gains.forgetting, gains.prediction_deadband_rad_s2
+        if gains.covariance != self._pe.covariance:
+            self._pe.covariance = gains.covariance
+            self._pe.reset_covariance()
 
     def reset(self, u_applied: np.ndarray | None = None) -> None:
         """Forget the plan and the reference trajectory; theta is kept."""
@@ -402,8 +401,10 @@ class AdaptiveMPC:
         if q_goal.size == n and len(joints) != n:
             q_goal = q_goal[joints]
         q = x[n : 2 * n][joints]
-        if self._q_ref is None or self.reference_passthrough:
-            self._q_ref = q.copy() if not self.reference_passthrough else q_goal.copy()
+        if self.reference_passthrough:
+            self._q_ref = q_goal.copy()  # sine goals: q_ref = q_goal (Sec 4.2.3)
+        elif self._q_ref is None:
+            self._q_ref = q.copy()  # after a reset the reference starts where the arm is
         u_now = mpc.u_applied if mpc.u_applied is not None else model.rest_input()
         linear = mpc.continuous_model(x, u_now)
         g_accel = self._gravity_accel(linear.c) if mpc.method != "ts" else None
