@@ -327,13 +327,6 @@ def patch_weights(current: MPCWeights, patch: Mapping[str, object], joint_names:
 # regressor element, or one number.
 _PER_LINK = ("alpha_ref",)
 _PER_ELEMENT = ("gamma", "sigma")
-# Slider ranges of the scalar adaptive gains (their schema gives none): min, max, step.
-_SCALAR_SLIDERS = {
-    "deadband_deg": (0.0, 5.0, 0.05),
-    "forgetting": (0.95, 1.0, 0.001),
-    "covariance": (0.1, 100.0, 0.1),
-    "prediction_deadband_rad_s2": (0.0, 5.0, 0.05),
-}
 
 
 @dataclass(frozen=True)
@@ -355,17 +348,16 @@ def adaptive_gain_fields() -> tuple[AdaptiveGainField, ...]:
     """The adaptive gains in declaration order, read from the pydantic schema."""
     out = []
     for name, field in AdaptiveGains.model_fields.items():
-        extra = field.json_schema_extra if isinstance(field.json_schema_extra, dict) else {}
-        lo, hi, step = _SCALAR_SLIDERS.get(name, (0.0, 1.0, 0.01))
+        extra = field.json_schema_extra  # every field has its slider range there (controllers.adaptive)
         shape = "link" if name in _PER_LINK else "element" if name in _PER_ELEMENT else "scalar"
         out.append(
             AdaptiveGainField(
                 name=name,
                 description=field.description or name,
                 shape=shape,
-                slider_min=float(extra.get("slider_min", lo)),
-                slider_max=float(extra.get("slider_max", hi)),
-                slider_step=float(extra.get("slider_step", step)),
+                slider_min=float(extra["slider_min"]),
+                slider_max=float(extra["slider_max"]),
+                slider_step=float(extra["slider_step"]),
             )
         )
     return tuple(out)

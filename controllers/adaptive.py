@@ -69,6 +69,7 @@ __all__ = [
 ]
 
 ADAPTIVE_LAWS: tuple[str, ...] = ("none", "mrac-mpc", "mrac-direct", "composite-mpc")
+_TARGET_EVERY = 10  # ticks between two pressure-target solves of the composite law (same goal)
 
 Gain = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 
@@ -106,15 +107,18 @@ class AdaptiveGains(BaseModel):
     sigma: tuple[tuple[Gain, ...], ...] = Field(
         description="sigma-modification per regressor element, Eq 4.11", json_schema_extra=_slider(0, 100, 0.1)
     )
-    deadband_deg: Gain = Field(1.0, description="no adaptation while |q_err| is below this (deg), Eq 4.11")
+    deadband_deg: Gain = Field(
+        1.0, description="no adaptation while |q_err| is below this (deg), Eq 4.11", json_schema_extra=_slider(0, 5, 0.05)
+    )
     forgetting: Annotated[float, Field(gt=0.9, le=1.0, allow_inf_nan=False)] = Field(
-        0.999, description="composite law: RLS forgetting factor per tick"
+        0.999, description="composite law: RLS forgetting factor per tick", json_schema_extra=_slider(0.95, 1, 0.0005)
     )
     covariance: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] = Field(
-        1.0, description="composite law: initial (and largest) RLS covariance"
+        1.0, description="composite law: initial (and largest) RLS covariance", json_schema_extra=_slider(0.1, 100, 0.1)
     )
     prediction_deadband_rad_s2: Gain = Field(
-        0.0, description="composite law: prediction errors below this (rad/s^2) teach nothing"
+        0.0, description="composite law: prediction errors below this (rad/s^2) teach nothing",
+        json_schema_extra=_slider(0, 5, 0.05),
     )
 
     @model_validator(mode="after")
@@ -288,6 +292,7 @@ class AdaptiveMPC:
         self.theta = np.zeros(self.regressor.size)
         self.reference_passthrough = False
         self._q_ref: np.ndarray | None = None
+        self._target_cache: tuple[np.ndarray, np.ndarray | None, int] | None = None  # (q_goal, targets, age)
         self._pending: tuple[np.ndarray, np.ndarray] | None = None  # (qd_pred of the controlled links, phi)
         n = len(mpc.joints)
         self.telemetry = AdaptiveTelemetry(np.zeros(n), np.zeros(n), self.parameters(), np.zeros(n), np.zeros(n, bool))
@@ -322,6 +327,7 @@ class AdaptiveMPC:
             raise ValueError(f"unknown adaptive law {law!r}; choose one of {', '.join(ADAPTIVE_LAWS)}")
         self.law = law
         self._pending = None
+        self._target_cache = None
 
     def set_gains(self, gains: AdaptiveGains) -> None:
         """Swap in new adaptive gains (same regressor layout)."""
@@ -345,12 +351,14 @@ class AdaptiveMPC:
         self.mpc.reset(u_applied)
         self._q_ref = None
         self._pending = None
+        self._target_cache = None
 
     def reset_theta(self) -> None:
         """theta (and the composite law's estimate) back to zero."""
         self.theta[:] = 0.0
         self._pe.theta[:] = 0.0
         self._pe.reset_covariance()
+        self._target_cache = None
 
     def parameter_layout(self) -> tuple[tuple[str, ...], ...]:
         """Names of the adapted parameters per link: theta's regressor elements,
@@ -391,6 +399,7 @@ class AdaptiveMPC:
         if state.get("composite"):
             self._pe.load(state["composite"])  # validates before it assigns
         self.theta = theta
+        self._target_cache = None
 
     # -- one tick ----------------------------------------------------------------------
     def step(self, x: np.ndarray, q_goal_rad: np.ndarray) -> ControlOutput:
@@ -425,7 +434,7 @@ class AdaptiveMPC:
             phi_pe = self._pe.regressor.evaluate(model, x, linear.A, g_accel)
             omega = omega + self._pe.omega(phi_pe)
 
-        u_target = self._pressure_targets(x, q_goal, joints) if self.law == "composite-mpc" else None
+        u_target = self._targets(x, q_goal, joints) if self.law == "composite-mpc" else None
         if self.law in ("mrac-mpc", "composite-mpc"):
             offset = np.zeros(n)
             offset[joints] = -omega  # Eq 4.8: the model sees d - Omega
@@ -444,6 +453,16 @@ class AdaptiveMPC:
             self._q_ref = q_goal + (self._q_ref - q_goal) * np.exp(-self._alpha_ref * self.dt_s)
         self.telemetry = AdaptiveTelemetry(self._q_ref.copy(), q_err, self.parameters(), omega, adapting, phi)
         return out
+
+    def _targets(self, x: np.ndarray, q_goal: np.ndarray, joints: list[int]) -> np.ndarray | None:
+        """:meth:`_pressure_targets`, recomputed when the goal changes and otherwise
+        every ``_TARGET_EVERY`` ticks (they follow the slowly learnt Omega; a solve
+        costs about a third of a composite tick)."""
+        cached = self._target_cache
+        if cached is None or cached[2] >= _TARGET_EVERY or not np.array_equal(cached[0], q_goal):
+            cached = (q_goal.copy(), self._pressure_targets(x, q_goal, joints), 0)
+        self._target_cache = (cached[0], cached[1], cached[2] + 1)
+        return cached[1]
 
     def _pressure_targets(self, x: np.ndarray, q_goal: np.ndarray, joints: list[int]) -> np.ndarray | None:
         """Chamber pressures that hold q_goal in the *adapted* model (pneumatic
