@@ -23,18 +23,18 @@ every control tick, runs one of these laws (selectable while it runs):
   x - x_ref.
 - ``composite-mpc`` (ours, beyond the thesis): two changes aimed at the
   thesis's complaints (theta settling over minutes, little gain in rise
-  time). (1) Omega = (theta + theta_pe) Phi, where theta follows Eq 4.11 and
-  theta_pe is fitted by recursive least squares to the model's one-step
-  prediction error (:class:`PredictionErrorLaw`), so what the payload does
-  to the dynamics is learnt from how the arm moves, within a second, not
-  from the tracking error over minutes (composite adaptation, Slotine and
-  Li). (2) The pressure target of Eq 3.40's stiffness term becomes, per
-  tick, the pair of chamber pressures that holds q_goal against the spring,
-  gravity and the learnt Omega in the adapted model
-  (:meth:`AdaptiveMPC._pressure_targets`), so
-  that term stops pulling against the tracking term: the steady-state
-  target calculation of offset-free MPC. The MPC weights, horizon and
-  bounds are untouched.
+  time). (1) Omega = theta . Phi + theta_pe . Phi_pe, where theta follows Eq
+  4.11 (gamma = 0 by default) and theta_pe is fitted by recursive least
+  squares to the model's one-step prediction error on each link's own
+  acceleration terms (:class:`PredictionErrorLaw`): what the payload does
+  to the dynamics is learnt from how the arm moves, not from the tracking
+  error (the prediction-error half of composite adaptation, Slotine and
+  Li). (2) The pressure target of Eq 3.40's stiffness term becomes the pair
+  of chamber pressures that holds q_goal in the adapted model
+  (:meth:`AdaptiveMPC._pressure_targets`, re-solved when the goal changes
+  and every ``_TARGET_EVERY`` ticks), so that term stops pulling against the
+  tracking term: the steady-state target calculation of offset-free MPC.
+  The MPC weights, horizon and bounds are untouched.
 
 theta is integrated at the control rate (explicit Euler, the thesis's
 "numerically integrated"); q_ref by the exact solution of Eq 4.9 over a tick;
@@ -195,10 +195,11 @@ class PredictionErrorLaw:
     sees d - Omega). Phi_pe is each link's own acceleration terms (its row of
     A times its states, and its gravity, :func:`prediction_layout`), which a
     payload scales (M grows) and adds to (gravity); Eq 4.15's column for
-    link 2 has only two elements. This is the prediction-error half of composite adaptation
-    (Slotine and Li); the tracking-error half is Eq 4.11, kept as the thesis
-    has it. The covariance is reset to its initial value when its trace
-    would exceed it (bounded, no wind-up without excitation).
+    link 2 has only two elements. The regression runs on Phi_pe / s (s each
+    element's typical size) so that one prior covariance suits all; the
+    covariance is reset to that prior when its trace would exceed it
+    (bounded: no wind-up without excitation). A sample with a non-finite
+    value teaches nothing.
     """
 
     def __init__(

@@ -222,3 +222,20 @@ def test_the_inertia_sweep_fixes_each_controllers_model_inertia(tmp_path: Path) 
         ctl = _controller(setup, section, 0.01, 30, None)
         assert ctl.model.mass_matrix(np.zeros(1))[0, 0] == pytest.approx(section.model_inertia_kg_m2)
         assert ctl.model.gravity(np.array([0.5])) == pytest.approx(setup.nominal.gravity(np.array([0.5])))
+
+
+def test_a_sine_experiment_reports_rms_and_passes_the_goal_to_q_ref(tmp_path: Path) -> None:
+    """Fig 4.12's rows: RMS only, and the adaptive reference model passed through."""
+    experiment = load_experiment(
+        "king-louie-mrac",
+        ["duration_s=2", "goal.kind=\"sine\"", "goal.period_s=2", "adaptation.warmup_s=0",
+         'controllers=[{name = "ct-mpc", label = "Nominal"}, {name = "mrac-mpc", label = "MRAC/MPC"}]'],
+    )
+    doc = run_experiment(experiment, tmp_path)
+    for run in doc["runs"]:
+        assert set(run["links"]) == {"2", "3", "4"}
+        assert all(set(m) == {"rms_error_deg"} and m["rms_error_deg"] > 0 for m in run["links"].values())
+    t, q_ref = read_series(tmp_path / doc["runs"][1]["recording"], "adaptive/q_ref_deg")
+    _, goal = read_series(tmp_path / doc["runs"][1]["recording"], "goal/q_deg")
+    assert np.allclose(q_ref, goal[:, 1:4])
+    assert "(25.3)" in format_table(doc)  # Table 4.3, nominal, sine, 3 lb, link 2

@@ -372,7 +372,7 @@ def _run_metrics(setup: _Setup, section: ControllerSection, arrays: RunArrays, r
     links: dict[str, dict] = {}
     if e.goal.kind == "sine":
         for i, link in enumerate(e.goal.links):
-            links[str(link)] = {"rms_error_deg": float(rms_error_deg(q[:, i], goal[:, i]))}
+            links[str(link)] = {"rms_error_deg": float(rms_error_deg(q[:, i], goal[:, i])[0])}
     else:
         per_link = step_metrics(t, q, goal, link_numbers=e.goal.links)
         for link in e.goal.links:
