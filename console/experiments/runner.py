@@ -343,7 +343,8 @@ def _adaptation_summary(setup: _Setup, ctl, arrays: RunArrays, theta_start: str 
     # the end of each hold is the slow part: when does that settle?
     changes = np.flatnonzero(np.any(np.diff(arrays.q_goal_rad, axis=0) != 0, axis=1))
     at_holds = np.concatenate([changes, [len(arrays.t_s) - 1]])
-    hold_settle = settling_time(arrays.t_s[at_holds], arrays.theta[at_holds]) if len(at_holds) > 1 else math.nan
+    steps = setup.experiment.goal.kind == "steps" and len(at_holds) > 1
+    hold_settle = settling_time(arrays.t_s[at_holds], arrays.theta[at_holds]) if steps else math.nan
     return {"law": ctl.law, "theta_start": theta_start, "links": links,
             "theta_settling_5pct_s": max(settles) if settles else None,
             "theta_end_of_hold_settling_5pct_s": None if math.isnan(hold_settle) else hold_settle}
