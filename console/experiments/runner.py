@@ -433,10 +433,7 @@ def _plot_end_effector(path: Path, setup: _Setup, series: list[tuple[str, np.nda
     ax.set_ylabel("distance to goal (cm)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.suptitle(f"{setup.experiment.name}: end effector distance from the goal pose (Fig 3.7)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, f"{setup.experiment.name}: end effector distance from the goal pose (Fig 3.7)")
 
 
 def _clean(d: dict) -> dict:
@@ -505,6 +502,14 @@ def _model_accuracy(setup: _Setup, out_dir: Path) -> dict:
 # -- plots -----------------------------------------------------------------------------------
 
 
+def _save(fig, path: Path, title: str, dpi: int = 110) -> None:
+    """Title, lay out, write and close a figure."""
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+
+
 def _plt():
     import matplotlib
 
@@ -529,10 +534,7 @@ def _plot_responses(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]]
         if row == 0:
             ax.legend(loc="best", fontsize=8, ncol=min(5, len(runs) + 1))
     axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle(f"{setup.experiment.name}: {setup.experiment.plant.name}", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, f"{setup.experiment.name}: {setup.experiment.plant.name}")
 
 
 def _plot_adaptation(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]], docs: list[dict]) -> None:
@@ -553,10 +555,7 @@ def _plot_adaptation(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]
             ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
-    fig.suptitle(f"{setup.experiment.name}: adapted parameters (Fig 4.5)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(fig, path, f"{setup.experiment.name}: adapted parameters (Fig 4.5)", dpi=100)
 
 
 def _plot_estimates(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]]) -> None:
@@ -572,10 +571,7 @@ def _plot_estimates(path: Path, setup: _Setup, runs: list[tuple[str, RunArrays]]
     ax.set_ylabel("inertia (kg m^2)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.suptitle(f"{setup.experiment.name}: estimated inertia (Fig 4.1)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, f"{setup.experiment.name}: estimated inertia (Fig 4.1)")
 
 
 def _plot_predictions(path: Path, t: np.ndarray, q_true_deg, u_deg, predictions, setup: _Setup, dt: float) -> None:
@@ -596,10 +592,7 @@ def _plot_predictions(path: Path, t: np.ndarray, q_true_deg, u_deg, predictions,
         if i == 0:
             ax.legend(fontsize=8, ncol=5)
     axes[-1, 0].set_xlabel("time (s)")
-    fig.suptitle("linearized predictions against the nonlinear model (Fig 3.2)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path, "linearized predictions against the nonlinear model (Fig 3.2)")
 
 
 # -- the whole experiment -------------------------------------------------------------------
