@@ -11,7 +11,9 @@ in request bodies: every float field here refuses them (the gains are checked
 by their own schema, :mod:`controllers.gains`, which refuses them too; the
 adaptive gains by :class:`controllers.adaptive.AdaptiveGains`). A request for
 the adaptive controller's law while none runs gets 409; an unknown theta file
-404, a theta file of another plant or regressor 422 (theta untouched).
+404, a theta file of another plant or regressor 422 (theta untouched). While the
+emergency stop is engaged (``POST /api/estop``, latched until ``POST /api/estop/clear``)
+open-loop commands and new goals get 409.
 """
 
 from __future__ import annotations
@@ -38,13 +40,14 @@ from plant.interface import Fault
 from console.control import (
     AdaptiveInactiveError,
     ControllerActiveError,
+    EStopEngagedError,
     adaptive_gain_fields,
     adaptive_gains_dict,
     all_gain_fields,
     weights_dict,
 )
 from console.goal import LiveGoal, build_sine, build_steps, parse_goal_text, resolve_joints
-from console.runtime import Runtime, Snapshot, ThetaFile, ThetaNotFoundError
+from console.runtime import EStopStatus, Runtime, Snapshot, ThetaFile, ThetaNotFoundError
 
 __all__ = ["create_app"]
 
@@ -71,6 +74,18 @@ class HealthResponse(BaseModel):
     viser_url: str | None = Field(description="URL of the viser 3D view")
     controller: str = Field(description='the control mode: "open-loop" or a controller name')
     control_rate_hz: float = Field(description="control ticks per wall second over the last second (0 in open loop)")
+    estop: bool = Field(False, description="whether the emergency stop is engaged (latched until cleared)")
+
+
+class EStopRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"reason": "operator"}]})
+    reason: str = Field("operator", max_length=200, description="why it was pressed, shown with the state")
+
+
+class EStopResponse(BaseModel):
+    engaged: bool = Field(description="whether the emergency stop holds the plant in its safe state")
+    since_t_s: float | None = Field(description="sim time at which it engaged, s (null when released)")
+    reason: str | None = Field(description="why it was engaged (null when released)")
 
 
 class StateResponse(BaseModel):
@@ -103,6 +118,7 @@ class StateResponse(BaseModel):
     inertia_kg_m2: float | None = Field(
         None, description="the Grub's estimated inertia under ls-mpc, rls-mpc, mhe-mpc, kg m^2; null otherwise"
     )
+    estop: bool = Field(False, description="whether the emergency stop is engaged (u is then the safe command)")
 
 
 class PlantResponse(BaseModel):
@@ -340,6 +356,9 @@ def _read_web_file(name: str) -> bytes:
 
 _REFUSED = {422: {"model": ErrorResponse, "description": "refused; the simulation goes on unchanged"}}
 _CONFLICT = {409: {"model": ErrorResponse, "description": "a controller drives the plant; select open-loop first"}}
+_ESTOP = {409: {"model": ErrorResponse, "description": "the emergency stop is engaged; clear it first"}}
+_COMMAND_CONFLICT = {409: {"model": ErrorResponse, "description": "a controller drives the plant (select open-loop "
+                           "first), or the emergency stop is engaged (clear it first)"}}
 _NOT_ADAPTIVE = {409: {"model": ErrorResponse, "description": "no adaptive controller runs; select one first"}}
 _NO_FILE = {404: {"model": ErrorResponse, "description": "no saved theta file of that name"}}
 
@@ -385,6 +404,10 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
     async def _on_controller_active(_request: Request, err: ControllerActiveError) -> JSONResponse:
         return JSONResponse(status_code=409, content={"detail": str(err)})
 
+    @app.exception_handler(EStopEngagedError)
+    async def _on_estop(_request: Request, err: EStopEngagedError) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(err)})
+
     @app.exception_handler(AdaptiveInactiveError)
     async def _on_not_adaptive(_request: Request, err: AdaptiveInactiveError) -> JSONResponse:
         return JSONResponse(status_code=409, content={"detail": str(err)})
@@ -426,6 +449,7 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
             viser_url=viewer_url,
             controller=runtime.controller,
             control_rate_hz=_finite(snap.control.control_rate_hz),
+            estop=snap.estop,
         )
 
     @app.get("/api/state", response_model=StateResponse, tags=["status"])
@@ -451,7 +475,28 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
             omega_rad_s2=None if snap.adaptive is None else _floats(snap.adaptive.omega_rad_s2),
             theta=None if snap.adaptive is None else [_floats(t) for t in snap.adaptive.theta_per_link()],
             inertia_kg_m2=snap.inertia_kg_m2,
+            estop=snap.estop,
         )
+
+    # -- emergency stop -------------------------------------------------------
+
+    @app.get("/api/estop", response_model=EStopResponse, tags=["run control"])
+    def estop() -> EStopResponse:
+        """Whether the emergency stop is engaged, since when (sim time) and why."""
+        return _estop_response(runtime.estop_status())
+
+    @app.post("/api/estop", response_model=EStopResponse, responses=_REFUSED, tags=["run control"])
+    def engage_estop(body: EStopRequest | None = None) -> EStopResponse:
+        """Engage the emergency stop, within one control period: vent every chamber to 0 kPa
+        (pneumatic plants) or hold q_des at the measured q (Baxter), every tick, with the
+        controller not stepped and the goal stopped. It latches until POST /api/estop/clear."""
+        return _estop_response(runtime.engage_estop(body.reason if body is not None else "operator"))
+
+    @app.post("/api/estop/clear", response_model=EStopResponse, tags=["run control"])
+    def clear_estop() -> EStopResponse:
+        """Release the emergency stop: the controller restarts from the input the plant holds and
+        its mode resumes; the goal stays stopped (start it again)."""
+        return _estop_response(runtime.clear_estop())
 
     @app.get("/api/plants", response_model=list[str], tags=["plant"])
     def plants() -> list[str]:
@@ -479,7 +524,8 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         kg = runtime.set_payload(body.kg) if body.kg is not None else runtime.set_payload_lb(body.lb)
         return PayloadResponse(payload_kg=kg, payload_lb=kg / LB_KG)
 
-    @app.put("/api/command", response_model=CommandResponse, responses={**_REFUSED, **_CONFLICT}, tags=["plant"])
+    @app.put("/api/command", response_model=CommandResponse, responses={**_REFUSED, **_COMMAND_CONFLICT},
+             tags=["plant"])
     def set_command(body: CommandRequest) -> CommandResponse:
         """Hold the open-loop input ``u`` (one value per input, within its limits); only in open loop."""
         return CommandResponse(u=[float(v) for v in runtime.set_command(body.u)])
@@ -569,7 +615,7 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         """The goal the controller follows: a running script or a held goal."""
         return _goal_response(runtime, runtime.goal)
 
-    @app.put("/api/goal", response_model=GoalResponse, responses=_REFUSED, tags=["control"])
+    @app.put("/api/goal", response_model=GoalResponse, responses={**_REFUSED, **_ESTOP}, tags=["control"])
     def start_goal(body: GoalRequest) -> GoalResponse:
         """Start steps, a sine or a goal script now; its times count from now (sim time)."""
         kind, script = _goal_script(runtime, body)
@@ -588,6 +634,10 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         return state()
 
     return app
+
+
+def _estop_response(status: EStopStatus) -> EStopResponse:
+    return EStopResponse(engaged=status.engaged, since_t_s=status.since_t_s, reason=status.reason)
 
 
 def _controller_response(runtime: Runtime) -> ControllerResponse:

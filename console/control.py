@@ -77,6 +77,7 @@ __all__ = [
     "mode_for_plant",
     "UnknownControllerError",
     "ControllerActiveError",
+    "EStopEngagedError",
     "AdaptiveInactiveError",
     "AdaptiveStatus",
     "AdaptiveGainField",
@@ -126,6 +127,10 @@ class UnknownControllerError(ValueError):
 
 class ControllerActiveError(RuntimeError):
     """An open-loop command while a controller drives the plant."""
+
+
+class EStopEngagedError(RuntimeError):
+    """An open-loop command or a goal while the emergency stop is engaged (clear it first)."""
 
 
 class AdaptiveInactiveError(RuntimeError):
@@ -636,6 +641,7 @@ class ClosedLoop:
         self._sync_reference = True  # tell the adaptive controller whether the goal is a sine
         self._goal = LiveGoal.hold(np.zeros(info.n_joints))
         self._needs_reset = True
+        self._estopped = False  # loop thread: the e-stop holds the plant; no tick runs (console.runtime)
         self._tick = 0
         self._peak_step_s = 0.0
         self._last_fault_log_s = -math.inf
@@ -968,7 +974,8 @@ class ClosedLoop:
         if pending_weights is not None:
             self._swap_weights(pending_weights)
         if pending_goal is not None:
-            self._goal = pending_goal
+            # under the e-stop goals stay stopped: a goal that slipped in is held where it is
+            self._goal = pending_goal.stopped(t_s) if self._estopped else pending_goal
             self._sync_reference = True
         if self._sync_reference:
             self._sync_reference = False
@@ -977,7 +984,7 @@ class ClosedLoop:
                 self._controller.reference_passthrough = isinstance(self._goal.script, SineTrajectory)
         if self._actions:
             self.run_actions()
-        if self._needs_reset and self._controller is not None:
+        if self._needs_reset and self._controller is not None and not self._estopped:
             self._needs_reset = False
             try:
                 self._controller.reset(np.asarray(u_held, dtype=float).copy())
@@ -992,9 +999,30 @@ class ClosedLoop:
         :meth:`plant.simulator.SimulatedPlant.advance_to` does), so a rate that does
         not divide the physics rate keeps its average rate.
         """
-        if self._controller is None or self._needs_reset:
+        if self._controller is None or self._needs_reset or self._estopped:
             return None
         return self._tick_step(self._tick, dt_s) - step_index
+
+    @property
+    def estopped(self) -> bool:
+        """Whether the e-stop holds this loop (no controller tick runs)."""
+        return self._estopped
+
+    def engage_estop(self, t_s: float) -> None:
+        """The e-stop engaged (loop thread, between ticks): stop ticking and hold the goal
+        reached at ``t_s``. Requests are still taken (a new controller waits, unstepped)."""
+        self._estopped = True
+        with self._lock:
+            if self._pending_goal is not None:
+                self._pending_goal = self._pending_goal.stopped(t_s)
+        self._goal = self._goal.stopped(t_s)
+        self._sync_reference = True
+
+    def release_estop(self) -> None:
+        """The e-stop cleared (loop thread): the next :meth:`apply_requests` resets the controller
+        to the input the plant holds then, and ticks resume; the goal stays held."""
+        self._estopped = False
+        self._needs_reset = True
 
     @property
     def tick_time_s(self) -> float:

@@ -25,6 +25,16 @@ files are read and written in the caller's thread, in ``theta_dir``
 (``recordings/theta`` by default), under plain names only. The history for the
 plots adds q_ref (at the history rate) and theta (10 Hz, the last minute).
 
+Emergency stop: :meth:`Runtime.engage_estop` parks a request that the loop thread
+takes at the start of its next iteration (within one control period): from then on,
+every iteration, it writes the safe state (every chamber vented to 0 kPa on the
+pneumatic plants; on Baxter q_des held at the q measured when it engaged), the
+controller is not stepped and the goal is held. It latches: requests (controller,
+gains) are still taken but reach the plant only after :meth:`Runtime.clear_estop`,
+when the controller is reset to the input the plant holds and its mode resumes (the
+goal stays stopped). Open-loop commands and new goals are refused meanwhile
+(:class:`~console.control.EStopEngagedError`); a plant reset or switch keeps it engaged.
+
 Threads: the loop thread is the only one that steps the simulator and the
 controller. Every other thread (FastAPI handlers, viser callbacks, the viewer)
 talks to the plant through the thread-safe methods below, which hold the
@@ -64,6 +74,7 @@ from console.control import (
     ClosedLoop,
     ControllerActiveError,
     ControllerFactory,
+    EStopEngagedError,
     ControlStats,
     GainField,
     build_controller,
@@ -76,6 +87,7 @@ from console.control import (
 from console.goal import GoalKind, LiveGoal
 
 __all__ = [
+    "EStopStatus",
     "LoopStats",
     "Snapshot",
     "History",
@@ -125,6 +137,15 @@ class ThetaFile:
     plant: str | None
     saved_at: str | None
     law: str | None
+
+
+@dataclass(frozen=True)
+class EStopStatus:
+    """The emergency stop: whether it is engaged, since when (sim time, s) and why."""
+
+    engaged: bool
+    since_t_s: float | None
+    reason: str | None
 
 
 @dataclass(frozen=True)
@@ -183,6 +204,7 @@ class Snapshot:
     control: ControlStats
     adaptive: AdaptiveStatus | None = None
     inertia_kg_m2: float | None = None
+    estop: bool = False
 
 
 @dataclass(frozen=True)
@@ -391,6 +413,14 @@ class Runtime:
         self._overruns = 0
         self._rate_samples: collections.deque[tuple[float, int]] = collections.deque()
         self._loop_rate_hz = 0.0
+        # The emergency stop: requests (any thread, under the e-stop lock), taken by the loop
+        # thread at the start of an iteration; its state is published under the pub lock.
+        self._estop_lock = threading.Lock()
+        self._estop_requests: list[tuple[bool, str, concurrent.futures.Future]] = []
+        self._estop_engaged = False
+        self._estop_since_t_s: float | None = None
+        self._estop_reason: str | None = None
+        self._estop_u: np.ndarray | None = None  # the safe command written every iteration (loop thread)
 
         with self._pub_lock:
             self._reset_published_locked()
@@ -492,6 +522,7 @@ class Runtime:
                 control=self._published_loop.stats(),
                 adaptive=self._published_loop.adaptive_status(),
                 inertia_kg_m2=self._published_loop.inertia_estimate_kg_m2(),
+                estop=self._estop_engaged,
             )
 
     def history(self) -> History:
@@ -545,6 +576,106 @@ class Runtime:
         with self._pub_lock:
             return float(self._latest.t_s)
 
+    # ------------------------------------------------------------------ emergency stop
+
+    def estop_status(self) -> EStopStatus:
+        """Whether the emergency stop is engaged, since when (sim time) and why."""
+        with self._pub_lock:
+            return EStopStatus(self._estop_engaged, self._estop_since_t_s, self._estop_reason)
+
+    def engage_estop(self, reason: str = "operator") -> EStopStatus:
+        """Engage the emergency stop; returns once the loop has taken it (its next iteration).
+
+        Engaging it again while engaged changes nothing (it keeps its time and reason).
+        """
+        status = self._request_estop(True, str(reason or "operator"))
+        logger.warning("EMERGENCY STOP engaged on %s (%s)", self.plant, status.reason)
+        return status
+
+    def clear_estop(self) -> EStopStatus:
+        """Release the emergency stop: the controller is reset to the input the plant holds and
+        its mode resumes; the goal stays stopped. Clearing a released one changes nothing."""
+        status = self._request_estop(False, "")
+        logger.warning("emergency stop cleared on %s", self.plant)
+        return status
+
+    def _estop_blocks(self) -> str | None:
+        """Why commands are refused now (engaged, or an engage waiting for the loop), else None."""
+        with self._estop_lock:
+            pending = any(engage for engage, _r, _f in self._estop_requests)
+        with self._pub_lock:
+            engaged, since, reason = self._estop_engaged, self._estop_since_t_s, self._estop_reason
+        if not (engaged or pending):
+            return None
+        when = f" since t = {since:.3f} s" if engaged and since is not None else ""
+        why = f" ({reason})" if engaged and reason else ""
+        return f"the emergency stop is engaged{when}{why}; POST /api/estop/clear first"
+
+    def _request_estop(self, engage: bool, reason: str) -> EStopStatus:
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        with self._estop_lock:
+            self._estop_requests.append((engage, reason, future))
+        if not self.running:
+            with self._sim_lock:
+                self._apply_estop_requests(self._sim, self._loop)
+        try:
+            future.result(timeout=_LOOP_CALL_TIMEOUT_S)
+        except concurrent.futures.TimeoutError:
+            raise RuntimeError(
+                f"the control loop did not take the e-stop request within {_LOOP_CALL_TIMEOUT_S:g} s"
+            ) from None
+        return self.estop_status()
+
+    def _apply_estop_requests(self, sim: SimulatedPlant, loop: ClosedLoop) -> None:
+        """Take the e-stop requests in order (loop thread at an iteration's start, sim lock held);
+        never raises."""
+        with self._estop_lock:
+            requests, self._estop_requests = self._estop_requests, []
+        for engage, reason, future in requests:
+            try:
+                if engage and not self._estop_engaged:
+                    with self._pub_lock:
+                        self._estop_engaged = True
+                        self._estop_since_t_s = float(self._latest.t_s)
+                        self._estop_reason = reason
+                    self._enter_safe_state(sim, loop)
+                elif not engage and self._estop_engaged:
+                    with self._pub_lock:
+                        self._estop_engaged = False
+                        self._estop_since_t_s = self._estop_reason = None
+                    self._estop_u = None
+                    loop.release_estop()
+            except Exception as err:  # noqa: BLE001 - the loop must never die
+                logger.exception("e-stop request failed")
+                future.set_exception(err)
+            else:
+                future.set_result(None)
+
+    def _enter_safe_state(self, sim: SimulatedPlant, loop: ClosedLoop) -> None:
+        """Hold ``loop`` (no ticks, goal stopped) and write the safe state (sim lock held): every
+        chamber at 0 kPa on a pneumatic plant, else q_des = the latest measured q."""
+        info = sim.info
+        with self._pub_lock:
+            m = self._latest
+        if info.input_kind == InputKind.PRESSURE:
+            target = np.zeros(info.n_inputs)
+        else:
+            target = np.asarray(m.q_rad, dtype=float)
+            if target.shape != (info.n_inputs,) or not np.all(np.isfinite(target)):
+                target = np.asarray(sim.u, dtype=float)  # a diverged measurement: hold the command
+        self._estop_u = np.clip(target, info.u_min, info.u_max)
+        loop.engage_estop(float(m.t_s))
+        self._write_safe_command(sim)
+
+    def _write_safe_command(self, sim: SimulatedPlant) -> None:
+        """Write the e-stop's safe command (sim lock held)."""
+        if self._estop_u is None:
+            return
+        status = sim.write(Command(self._estop_u))
+        with self._pub_lock:
+            self._u = np.asarray(status.applied, dtype=float).copy()
+            self._write_faults = status.faults
+
     # ------------------------------------------------------------------ commands
 
     def set_command(self, u: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -557,6 +688,9 @@ class Runtime:
                 previous input.
         """
         with self._sim_lock:
+            blocked = self._estop_blocks()
+            if blocked is not None:
+                raise EStopEngagedError(f"open-loop command refused: {blocked}")
             if self._loop.closed:
                 raise ControllerActiveError(
                     f"the controller {self._loop.mode} drives {self._sim.info.name}; "
@@ -653,8 +787,12 @@ class Runtime:
 
         Raises:
             ValueError: a script for another number of joints.
+            EStopEngagedError: the emergency stop is engaged.
         """
         with self._switch_lock:
+            blocked = self._estop_blocks()
+            if blocked is not None:
+                raise EStopEngagedError(f"goal refused: {blocked}")
             goal = LiveGoal.start(kind, script, self.sim_time_s(), repeat)
             self._loop.request_goal(goal)
         logger.info("goal %s started on %s at t = %.3f s", kind, self.plant, goal.t_start_s)
@@ -869,6 +1007,8 @@ class Runtime:
                     self._plant_serial += 1
                     self._write_faults = Fault.NONE
                     self._reset_published_locked()
+                if self._estop_engaged:  # latched: the new plant starts in the safe state
+                    self._enter_safe_state(new_sim, new_loop)
         logger.info("plant switched to %s", name)
         return new_sim.info
 
@@ -884,6 +1024,8 @@ class Runtime:
             with self._pub_lock:
                 self._write_faults = Fault.NONE
                 self._reset_published_locked()
+            if self._estop_engaged:  # latched: the reset plant stays in the safe state
+                self._enter_safe_state(self._sim, self._loop)
         logger.info("plant %s reset", self.plant)
 
     # ------------------------------------------------------------------ the loop
@@ -999,7 +1141,11 @@ class Runtime:
             with self._sim_lock:
                 sim, loop = self._sim, self._loop
                 dt_s = sim.dt_s
+                if self._estop_requests:
+                    self._apply_estop_requests(sim, loop)
                 loop.apply_requests(sim.t_s, sim.u)
+                if self._estop_engaged:
+                    self._write_safe_command(sim)  # every iteration: nothing else writes meanwhile
                 due = self._due_steps(now_s, dt_s)
                 to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
                 tick_now = to_tick is not None and to_tick <= due

@@ -313,6 +313,8 @@ class Viewer:
         self._controller_dropdown: viser.GuiDropdownHandle[str] | None = None
         self._status: viser.GuiMarkdownHandle | None = None
         self._controller_status: viser.GuiMarkdownHandle | None = None
+        self._estop_button: viser.GuiButtonHandle | None = None
+        self._clear_estop_button: viser.GuiButtonHandle | None = None
         self._urdf_cache: dict[Path, yourdfpy.URDF] = {}  # Baxter's meshes take seconds to load
         self._command_lock = threading.Lock()  # slider callbacks' read-modify-write of u
         self._gains_lock = threading.Lock()  # gain slider callbacks' read-modify-write of the weights
@@ -365,7 +367,16 @@ class Viewer:
     # ------------------------------------------------------------------ GUI
 
     def _build_static_gui(self, server: viser.ViserServer) -> None:
-        """The parts of the GUI that survive a plant switch: plant and controller."""
+        """The parts of the GUI that survive a plant switch: the e-stop, plant and controller."""
+        # The emergency stop, at the top of the panel: latched until "Clear e-stop".
+        estop = self._estop_button = server.gui.add_button(
+            "EMERGENCY STOP", color="red", icon=viser.Icon.ALERT_OCTAGON, order=-2,
+            hint="vent every chamber to 0 kPa (Baxter: hold position) within one control period; latches",
+        )
+        clear = self._clear_estop_button = server.gui.add_button(
+            "Clear e-stop", icon=viser.Icon.LOCK_OPEN, order=-1, disabled=True,
+            hint="release the e-stop: the controller restarts from the held input; restart the goal yourself",
+        )
         with server.gui.add_folder("Plant", order=0):
             self._plant_dropdown = server.gui.add_dropdown(
                 "Plant", self._runtime.plant_names, initial_value=self._runtime.plant
@@ -409,6 +420,23 @@ class Viewer:
         @reset.on_click
         def _(_event: viser.GuiEvent) -> None:
             self._runtime.reset()
+
+        @estop.on_click
+        def _(event: viser.GuiEvent) -> None:
+            try:
+                self._runtime.engage_estop("viser")
+            except RuntimeError as err:
+                self._notify(event, "E-stop not taken", str(err))
+            clear.disabled = False
+
+        @clear.on_click
+        def _(event: viser.GuiEvent) -> None:
+            try:
+                self._runtime.clear_estop()
+            except RuntimeError as err:
+                self._notify(event, "E-stop not cleared", str(err))
+                return
+            clear.disabled = True
 
     def _build_plant_view(self, snap: Snapshot) -> None:
         """Load the URDF and build the goal, gains, command and plot folders of one plant."""
@@ -1050,10 +1078,14 @@ class Viewer:
         if self._status is not None:
             stats = snap.stats
             self._status.content = (
-                f"**{snap.plant}** · sim t = {snap.measurement.t_s:.1f} s  \n"
+                ("**EMERGENCY STOP ENGAGED** (safe state held; clear to resume)  \n" if snap.estop else "")
+                + f"**{snap.plant}** · sim t = {snap.measurement.t_s:.1f} s  \n"
                 f"loop {stats.loop_rate_hz:.0f} Hz · RTF {stats.real_time_factor:.2f} · "
                 f"payload {snap.payload_kg / plant.LB_KG:.1f} lb ({snap.payload_kg:.2f} kg)"
             )
+        clear = self._clear_estop_button
+        if clear is not None and clear.disabled == snap.estop:
+            clear.disabled = not snap.estop
         mode = self._runtime.controller
         if self._controller_status is not None:
             self._controller_status.content = _controller_status(snap.control)
@@ -1064,7 +1096,7 @@ class Viewer:
             self._update_goal_widgets(view, view.goal, snap.measurement.t_s)
         if view.adaptation is not None:
             self._update_adaptation(view, view.adaptation, snap)
-        self._sync_sliders(view, snap, closed=mode != OPEN_LOOP)
+        self._sync_sliders(view, snap, closed=mode != OPEN_LOOP or snap.estop)
         self._sync_gains(view)
 
     def _update_goal_widgets(self, view: _PlantView, widgets: _GoalWidgets, t_s: float) -> None:

@@ -1,5 +1,5 @@
 // softarm operator page: polls /api/health, /api/state and /api/controller, embeds the viser view,
-// and attaches payloads (PUT /api/payload).
+// attaches payloads (PUT /api/payload) and engages / clears the emergency stop (POST /api/estop[/clear]).
 "use strict";
 
 const POLL_MS = 500;
@@ -105,6 +105,37 @@ document.querySelectorAll("#payload-buttons button").forEach((button) => {
   button.addEventListener("click", () => setPayload(Number(button.dataset.lb)));
 });
 
+function showEstop(estop) {
+  const panel = $("estop-panel");
+  panel.className = estop.engaged ? "estop-engaged" : "estop-released";
+  $("estop-clear").disabled = !estop.engaged;
+  $("estop-state").textContent = estop.engaged
+    ? `EMERGENCY STOP ENGAGED since t = ${fmt(estop.since_t_s, 2)} s (${estop.reason || "operator"})`
+    : "e-stop released";
+}
+
+async function postEstop(path, body) {
+  const error = $("estop-error");
+  try {
+    const response = await fetch(path, {
+      method: "POST",
+      headers: { "content-type": "application/json" },
+      body: body === undefined ? undefined : JSON.stringify(body),
+    });
+    const answer = await response.json();
+    if (!response.ok) throw new Error(answer.detail || `HTTP ${response.status}`);
+    error.hidden = true;
+    error.textContent = "";
+    showEstop(answer);
+  } catch (err) {
+    error.hidden = false;
+    error.textContent = `e-stop request failed: ${err.message}`;
+  }
+}
+
+$("estop").addEventListener("click", () => postEstop("/api/estop", { reason: "operator page" }));
+$("estop-clear").addEventListener("click", () => postEstop("/api/estop/clear"));
+
 function showController(ctl) {
   $("controller").textContent = ctl.name;
   const closed = ctl.name !== "open-loop";
@@ -122,11 +153,13 @@ function showController(ctl) {
 
 async function poll() {
   try {
-    const [health, state, ctl] = await Promise.all([
+    const [health, state, ctl, estop] = await Promise.all([
       getJson("/api/health"),
       getJson("/api/state"),
       getJson("/api/controller"),
+      getJson("/api/estop"),
     ]);
+    showEstop(estop);
     showViser(health.viser_url);
     await loadJointNames(state.plant);
     $("plant").textContent = health.plant;
