@@ -7,6 +7,8 @@ arguments and a handler)::
                   [--host 127.0.0.1] [--port 8000] [--viser-port 8080] [-v]
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
+    softarm recordings list [DIR]          (default DIR: recordings/)
+    softarm recordings show FILE [--json]
 
 Heavy modules (numpy, viser, uvicorn) are imported inside the handlers, after
 :func:`main` has set the process environment (one BLAS thread: the loop's
@@ -193,6 +195,114 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_bench)
 
 
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _cmd_recordings_list(args: argparse.Namespace) -> int:
+    """Every .rrd under DIR, newest first, one line each."""
+    from pathlib import Path
+
+    from console.recording import format_size, list_recordings
+
+    directory = Path(args.dir)
+    try:
+        rows = list_recordings(directory)
+    except FileNotFoundError:
+        print(f"softarm recordings list: {directory}: no such directory", file=sys.stderr)
+        return 2
+    if not rows:
+        print(f"no recordings (.rrd) under {directory}")
+        return 0
+    width = max(len("recording"), *(len(r["path"]) for r in rows))
+    header = f"{'recording':<{width}}  {'size':>9}  {'duration':>9}  {'plant':<11} {'controller':<14} label"
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        if r["error"]:
+            print(f"{r['path']:<{width}}  {format_size(r['size_bytes']):>9}  {'-':>9}  unreadable: {r['error']}")
+            continue
+        duration = f"{r['duration_s']:.2f} s"
+        print(f"{r['path']:<{width}}  {format_size(r['size_bytes']):>9}  {duration:>9}  "
+              f"{r['plant'] or '-':<11} {r['controller'] or '-':<14} {r['label'] or '-'}")
+    print(f"\n{len(rows)} recording(s) under {directory}")
+    return 0
+
+
+def _cmd_recordings_show(args: argparse.Namespace) -> int:
+    """A recording's summary and the step metrics recomputed from it."""
+    import json
+    from pathlib import Path
+
+    from console.recording import RecordingError, format_size, recording_metrics, recording_summary
+
+    path = Path(args.file)
+    try:
+        doc = recording_metrics(path)
+        error = None
+    except RecordingError as err:
+        error = err
+        try:  # a recording without q and goal still has a summary
+            doc = {**recording_summary(path), "goal_kind": None, "links": {}}
+        except RecordingError:
+            print(f"softarm recordings show: {err}", file=sys.stderr)
+            return 2
+    if args.json:
+        print(json.dumps({**doc, "metrics_error": None if error is None else str(error)}, indent=2))
+        return 0
+    print(f"recording: {doc['path']} ({format_size(doc['size_bytes'])})")
+    for key, value in doc["meta"].items():
+        print(f"  {key + ':':<16} {value if not isinstance(value, (dict, list)) else json.dumps(value)}")
+    print(f"  {'duration:':<16} {doc['duration_s']:.3f} s")
+    print(f"  {'samples:':<16} {doc['samples']}")
+    print("entities:")
+    width = max((len(e) for e in doc["entities"]), default=0)
+    for entity, info in doc["entities"].items():
+        names = f"  ({', '.join(info['names'])})" if info["names"] else ""
+        print(f"  {entity:<{width}}  {info['columns']:>3} column(s){names}")
+    if error is not None:
+        print(f"metrics: {error}")
+        return 0
+    if not doc["links"]:
+        print("metrics: no goal moves in this recording")
+        return 0
+    print(f"metrics recomputed from the file (goal: {doc['goal_kind']}):")
+    print(f"  {'link':>4}  {'RMS deg':>9}  {'q_goal err deg':>14}  {'rise 95% s':>10}  "
+          f"{'settle 5% s':>11}  {'overshoot %':>11}")
+    for link, m in doc["links"].items():
+        print(f"  {link:>4}  {_fmt(m.get('rms_error_deg'), '9.3f')}  {_fmt(m.get('goal_error_deg'), '14.3f')}  "
+              f"{_fmt(m.get('rise_time_95_s'), '10.3f')}  {_fmt(m.get('settling_time_5pct_s'), '11.3f')}  "
+              f"{_fmt(m.get('overshoot_pct'), '11.2f')}")
+    return 0
+
+
+def add_recordings_parser(subparsers: argparse._SubParsersAction) -> None:
+    """``softarm recordings list|show``: review rerun recordings without the server."""
+    p = subparsers.add_parser(
+        "recordings",
+        help="list rerun recordings, or show one with its metrics recomputed",
+        description="Review the .rrd recordings of runs and experiments without the server.",
+    )
+    sub = p.add_subparsers(dest="recordings_command", metavar="ACTION", required=True)
+    ls = sub.add_parser(
+        "list", parents=[_common_options()], help="every .rrd under DIR, newest first",
+        description="List every .rrd under DIR (recursively), newest first: size, duration, plant, "
+        "controller and label. Exit status 2 when DIR does not exist.",
+    )
+    ls.add_argument("dir", nargs="?", default="recordings", metavar="DIR",
+                    help="folder to search (default: %(default)s/)")
+    ls.set_defaults(handler=_cmd_recordings_list)
+    show = sub.add_parser(
+        "show", parents=[_common_options()], help="a recording's summary and its step metrics",
+        description="Print a recording's meta/run fields, duration, samples and entities, and the step "
+        "metrics (RMS, q_goal error, rise 95%%, settle 5%%, overshoot) recomputed from plant/q_deg and "
+        "goal/q_deg for the links whose goal moves. Exit status 2 when FILE is not a recording.",
+    )
+    show.add_argument("file", metavar="FILE", help="a .rrd recording")
+    show.add_argument("--json", action="store_true", help="print the summary and metrics as JSON")
+    show.set_defaults(handler=_cmd_recordings_show)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``softarm`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(
@@ -202,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_serve_parser(subparsers)
     add_experiment_parser(subparsers)
     add_bench_parser(subparsers)
+    add_recordings_parser(subparsers)
     return parser
 
 
