@@ -185,6 +185,7 @@ class _AdaptationWidgets:
     last_plot_s: float = 0.0
     last_files_s: float = 0.0
     last_theta_t_s: float = -1.0
+    synced_law: str = ""  # the runtime's law when the dropdown last followed it
 
 
 @dataclass
@@ -655,6 +656,7 @@ class Viewer:
                 self._runtime.set_law(event.target.value)
             except (ValueError, AdaptiveInactiveError) as err:
                 self._notify(event, "Law not switched", str(err))
+                event.target.value = self._runtime.law or "none"  # show what runs
 
         @save.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -793,9 +795,14 @@ class Viewer:
         if status != widgets.last_status:
             widgets.status.content = status
             widgets.last_status = status
+        # Follow the law when it changes elsewhere (the API), and only then: writing
+        # the dropdown on every refresh could undo an operator's pick that viser has
+        # taken but whose handler has not run yet (the handler reads the handle's value).
         shown = law or "none"
-        if widgets.law.value != shown and not self._touches.recent(widgets.law):
-            widgets.law.value = shown
+        if shown != widgets.synced_law:
+            widgets.synced_law = shown
+            if widgets.law.value != shown and not self._touches.recent(widgets.law):
+                widgets.law.value = shown
         now = time.monotonic()
         if now - widgets.last_files_s > _THETA_FILES_PERIOD_S:
             widgets.last_files_s = now
