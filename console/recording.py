@@ -94,13 +94,13 @@ def write_run_recording(
 
 
 def read_series(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """A vector series of a recording as (t_s (N,), values (N, k)), sorted by time."""
+    """A vector series of a recording as (t_s (N,), values (N, k)), sorted by time (a file cut
+    off at its end is read up to its last complete message)."""
     import pyarrow.compute as pc
-    from rerun.chunk import RrdReader
 
     entity = "/" + entity.lstrip("/")
     times, values = [], []
-    for chunk in RrdReader(str(path)).stream():
+    for chunk in _stream_chunks(Path(path)):
         if chunk.entity_path != entity or chunk.is_static:
             continue
         batch = chunk.to_record_batch()
@@ -122,12 +122,82 @@ class RecordingError(ValueError):
     """A file that is not a readable softarm recording."""
 
 
+# An .rrd file: a 12-byte stream header ("RRF2", version, options), then messages, each a
+# 16-byte header (kind: u64, payload length: u64, little-endian) and its payload; kind 0
+# ends the stream (a footer may follow). A file whose writer was killed ends early.
+_RRD_MAGIC = b"RRF2"
+_RRD_HEADER_BYTES = 12
+_RRD_MESSAGE_HEADER_BYTES = 16
+
+
+def complete_prefix_bytes(path: Path) -> int:
+    """How many leading bytes of ``path`` hold complete rerun messages: the whole file for
+    a finished recording, less for one whose writer was killed (or is still writing), and
+    0 when the file does not start like a rerun recording."""
+    import struct
+
+    size = Path(path).stat().st_size
+    with open(path, "rb") as f:
+        if f.read(4) != _RRD_MAGIC:
+            return 0
+        offset = _RRD_HEADER_BYTES
+        while offset + _RRD_MESSAGE_HEADER_BYTES <= size:
+            f.seek(offset)
+            kind, length = struct.unpack("<QQ", f.read(_RRD_MESSAGE_HEADER_BYTES))
+            end = offset + _RRD_MESSAGE_HEADER_BYTES + length
+            if end > size:
+                break  # the last message was cut off
+            offset = end
+            if kind == 0:  # end of stream: what follows is the footer
+                return size
+        return min(offset, size)
+
+
+def _stream_chunks(path: Path):
+    """The chunks of ``path``, tolerating a cut-off tail: a recording whose writer died
+    (SIGKILL, power loss) or that is being written now ends in a partial message, on which
+    rerun's reader refuses the whole file; then the complete messages before it are read
+    (from a temporary copy) and the partial one is left out."""
+    import shutil
+    import tempfile
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    complete = complete_prefix_bytes(path)
+    size = Path(path).stat().st_size
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")  # every unfinished file lacks it
+        if complete >= size or complete <= _RRD_HEADER_BYTES:
+            yield from RrdReader(str(path)).stream()  # finished (or garbage: rerun says why)
+            return
+        with tempfile.TemporaryDirectory(prefix="softarm-rrd-") as tmp:
+            copy = Path(tmp) / Path(path).name
+            with open(path, "rb") as src, open(copy, "wb") as dst:
+                shutil.copyfileobj(_LimitedReader(src, complete), dst)
+            yield from RrdReader(str(copy)).stream()
+
+
+class _LimitedReader:
+    """The first ``limit`` bytes of a binary file object (for ``shutil.copyfileobj``)."""
+
+    def __init__(self, f, limit: int) -> None:
+        self._f, self._left = f, limit
+
+    def read(self, n: int = -1) -> bytes:
+        if self._left <= 0:
+            return b""
+        n = self._left if n < 0 else min(n, self._left)
+        data = self._f.read(n)
+        self._left -= len(data)
+        return data
+
+
 def _read_chunks(path: Path) -> tuple[dict, dict[str, list[tuple[np.ndarray, np.ndarray]]], dict[str, list[str]]]:
     """(meta, {entity: [(t_ns, values)]}, {entity: series names}) of a recording,
     in one pass over its chunks; raises :class:`RecordingError` when ``path``
     is not a rerun recording."""
     import pyarrow.compute as pc
-    from rerun.chunk import RrdReader
 
     path = Path(path)
     if not path.is_file():
@@ -136,7 +206,7 @@ def _read_chunks(path: Path) -> tuple[dict, dict[str, list[tuple[np.ndarray, np.
     series: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     names: dict[str, list[str]] = {}
     try:
-        for chunk in RrdReader(str(path)).stream():
+        for chunk in _stream_chunks(path):
             entity = chunk.entity_path.lstrip("/")
             batch = chunk.to_record_batch()
             cols = batch.schema.names
@@ -207,10 +277,10 @@ def recording_metrics(path: Path) -> dict:
     most samples (a sine) gets the RMS error only, as in the sine experiments.
 
     Returns ``{"links": {"<link>": {metric: value or None}}, "goal_kind": ...}``
-    with the summary's fields beside them. Raises :class:`RecordingError` when the
-    file is not a recording or lacks plant/q_deg or goal/q_deg."""
-    from controllers.metrics import rms_error_deg, step_metrics
-
+    with the summary's fields beside them, and ``"joints"``: the RMS tracking error of
+    every joint by name (:func:`series_metrics`). Raises :class:`RecordingError` when the
+    file is not a recording or lacks plant/q_deg or goal/q_deg. A file cut off at its end
+    (a killed writer) is read up to its last complete message."""
     path = Path(path)
     meta, series, names = _read_chunks(path)
     summary = _summary_of(path, meta, series, names)
@@ -221,8 +291,31 @@ def recording_metrics(path: Path) -> dict:
     t_goal_ns, goal_deg = _joined(series["goal/q_deg"])
     if not np.array_equal(t_ns, t_goal_ns) or q_deg.shape != goal_deg.shape:
         raise RecordingError(f"{path}: plant/q_deg and goal/q_deg are not sampled together")
+    return {**summary, **series_metrics(t_ns, q_deg, goal_deg, names.get("plant/q_deg", []))}
+
+
+def series_metrics(t_ns: np.ndarray, q_deg: np.ndarray, goal_deg: np.ndarray, joint_names=()) -> dict:
+    """The metrics of :func:`recording_metrics` from the arrays themselves: sample times in
+    integer ns (as the timeline keeps them), q and goal in degrees, shape (N, n). The live
+    recorder (:mod:`console.recorder`) calls it on the very arrays it writes, so the live
+    numbers and the file's are the same.
+
+    Returns ``{"goal_kind", "links", "joints"}``: ``links`` as :func:`recording_metrics`
+    documents, ``joints`` the RMS of goal - q of every joint by name (deg; a steady goal too)."""
+    from controllers.metrics import rms_error_deg, step_metrics
+
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    q_deg = np.asarray(q_deg, dtype=float).reshape(len(t_ns), -1)
+    goal_deg = np.asarray(goal_deg, dtype=float).reshape(len(t_ns), -1)
+    n = q_deg.shape[1]
+    labels = [str(joint_names[j]) if j < len(joint_names) else str(j + 1) for j in range(n)]
+    if len(t_ns) == 0:
+        return {"goal_kind": "none", "links": {}, "joints": {}}
     t = t_ns * 1e-9  # the timeline keeps integer nanoseconds: times within 1 ns of the live ones
     q, goal = np.deg2rad(q_deg), np.deg2rad(goal_deg)
+    finite = np.all(np.isfinite(q) & np.isfinite(goal), axis=0)
+    joints = {labels[j]: (float(rms_error_deg(q[:, [j]], goal[:, [j]])[0]) if finite[j] else None)
+              for j in range(n)}
     changes = np.diff(goal, axis=0) != 0
     moving = [j for j in range(goal.shape[1]) if changes[:, j].any()]
     n_changes = int(np.any(changes[:, moving], axis=1).sum()) if moving else 0
@@ -235,7 +328,7 @@ def recording_metrics(path: Path) -> dict:
         numbers = [j + 1 for j in moving]
         per_link = step_metrics(t, q[:, moving], goal[:, moving], link_numbers=numbers)
         links = {str(link): per_link[link].as_dict() for link in numbers}
-    return {**summary, "goal_kind": goal_kind, "links": links}
+    return {"goal_kind": goal_kind, "links": links, "joints": joints}
 
 
 def list_recordings(directory: Path) -> list[dict]:

@@ -1,0 +1,1017 @@
+"""Live rerun recordings of the console: every run is written to ``recordings/`` as it happens.
+
+A *run* is one plant under one control mode, from the moment it starts until the
+plant, the mode or the plant's clock changes (a plant switch, a controller switch,
+a plant reset: each starts a new run in a new file, and the old one is finished
+cleanly). Each run goes to ``<dir>/<YYYYmmdd-HHMMSS>-<plant>-<controller>.rrd``
+(local time of its start; ``-2``, ``-3``, ... when that name is taken), in the
+entity layout of :mod:`console.recording`, so ``softarm recordings list|show``,
+:func:`~console.recording.recording_summary` and
+:func:`~console.recording.recording_metrics` read live recordings as they read the
+experiments'::
+
+    meta/run                       the run: plant, controller, joints, start time (static JSON)
+    plant/q_deg, plant/qd_deg_s    per control tick (or, in open loop and under the e-stop,
+    plant/p_plus_kpa, p_minus_kpa  at the control rate), on the ``time`` timeline (sim s)
+    plant/payload_kg
+    goal/q_deg, command/u          the goal the controller tracked, the input written
+    controller/step_time_us        the controller step (NaN when no step ran)
+    controller/tick_latency_us     from when the tick was due to its command written, wall time
+    adaptive/q_ref_deg, adaptive/omega_rad_s2, adaptive/theta   (adaptive modes)
+    estimator/inertia_kg_m2        (the Grub's inertia estimators)
+    events/<kind>                  TextLog: run, gains, adaptive_gains, law, goal, payload,
+                                   estop, fault, solver
+    <the URDF>, transforms/<joint> the arm's URDF (rerun's URDF loader) and its joints'
+                                   Transform3D at up to 30 Hz, so the 3D view moves
+
+Threads. The runtime's loop thread calls :class:`LoopFeed` once per row; the feed
+detects what changed (by identity: new gains, goal, law, payload, e-stop, fault
+counts) and hands the row to :meth:`RunRecorder.append`, which copies it into a
+preallocated numpy block under a lock held for the copy only (a few microseconds;
+no allocation but when a block is full, no I/O, no rerun call). A background
+writer thread swaps the block out every ``flush_period_s`` (0.25 s) and writes it
+with ``send_columns`` (one call per entity), then flushes the stream to disk, so a
+process killed with SIGKILL loses at most the last quarter second: rerun's
+``.rrd`` is a sequence of self-contained messages, and
+:mod:`console.recording` reads a file cut off inside its last message up to the
+message before.
+
+Failures never reach the control loop: an error while writing (a full disk, a
+folder that cannot be created, a rerun error) is logged once, counted in
+:meth:`RunRecorder.status`, and recording stops (rows are then dropped and
+counted); the loop goes on. Recording also stops before the disk is full (less
+than ``min_free_bytes`` left).
+
+Live metrics: the writer keeps the very arrays it wrote of plant/q_deg and
+goal/q_deg (and their integer-ns times) for the current run, and
+:meth:`RunRecorder.live_metrics` computes :func:`console.recording.series_metrics`
+on them: the numbers :func:`~console.recording.recording_metrics` recomputes from
+the file, as of the last flush.
+"""
+
+from __future__ import annotations
+
+import collections
+import datetime as _dt
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_RECORDINGS_DIR",
+    "RECORDING_NAME",
+    "RunSpec",
+    "RecorderStatus",
+    "RunRecorder",
+    "LoopFeed",
+    "recording_file_name",
+]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_RECORDINGS_DIR = Path("recordings")
+"""Where live recordings land by default (relative to the working directory)."""
+RECORDING_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,79}\.rrd")  # console.safe_names: 80 at most
+"""What a recording's file name looks like (the API accepts nothing else)."""
+
+FLUSH_PERIOD_S = 0.25
+"""How often the writer writes the rows gathered since its last pass and flushes them to disk."""
+BLOCK_ROWS = 512
+"""Rows per preallocated block (1.7 s at 300 Hz: a writer pass takes about 75)."""
+MAX_PENDING_ROWS = 600_000
+"""Rows kept for a writer that does not keep up (about half an hour at 300 Hz); beyond, rows are dropped."""
+MAX_LIVE_ROWS = 4_000_000
+"""Rows of q and goal kept for the live metrics (3.7 h at 300 Hz); a longer run's live metrics stop there."""
+TRANSFORM_RATE_HZ = 30.0
+"""Joint transforms for the 3D view, at most this often (sim time)."""
+MIN_FREE_BYTES = 64 * 1024 * 1024
+"""Recording stops when the disk has less room than this."""
+_MAX_EVENTS_PER_RUN_PASS = 10_000  # a flood of events (a fault at every tick) is cut here and counted
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]+", "-", text).strip("-") or "x"
+
+
+def recording_file_name(started_wall_s: float, plant: str, controller: str) -> str:
+    """``<YYYYmmdd-HHMMSS>-<plant>-<controller>.rrd`` for a run started at ``started_wall_s`` (local time)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(started_wall_s))
+    return f"{stamp}-{_slug(plant)}-{_slug(controller)}.rrd"
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a run is: the plant, the mode and the columns its rows have.
+
+    Attributes:
+        plant, controller: names (the controller is the mode: "open-loop", "ct-mpc", ...).
+        joint_names, input_names: the plant's joints and inputs (the series' names).
+        pressures: whether rows carry chamber pressures (the pneumatic plants).
+        adapted_links: the adapted joints of an adaptive mode (q_ref, Omega columns).
+        theta_names: one name per adapted parameter (theta columns).
+        estimator: whether rows carry an inertia estimate.
+        urdf_path: the arm's URDF for the 3D view (None: no 3D view).
+        control_rate_hz: rows per second of sim time (the control rate).
+        law: the adaptive law at the start (None unless adaptive).
+        started_wall_s: wall-clock time (``time.time()``) of the start, for the file name.
+        previous: "plant/controller" of the run before, for the run's first event.
+        extra: more fields for meta/run (e.g. the seed).
+    """
+
+    plant: str
+    controller: str
+    joint_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+    pressures: bool
+    adapted_links: tuple[str, ...] = ()
+    theta_names: tuple[str, ...] = ()
+    estimator: bool = False
+    urdf_path: Path | None = None
+    control_rate_hz: float | None = None
+    law: str | None = None
+    started_wall_s: float = 0.0
+    previous: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def meta(self, name: str) -> dict:
+        """The meta/run document of this run (what ``softarm recordings show`` prints)."""
+        started = _dt.datetime.fromtimestamp(self.started_wall_s).astimezone().isoformat(timespec="seconds")
+        doc = {
+            "kind": "live",
+            "recording": name,
+            "plant": self.plant,
+            "controller": self.controller,
+            "label": "live",
+            "started_at": started,
+            "joint_names": list(self.joint_names),
+            "input_names": list(self.input_names),
+            "control_rate_hz": self.control_rate_hz,
+            "previous_run": self.previous,
+        }
+        if self.adapted_links:
+            doc.update(law=self.law, adapted_links=list(self.adapted_links), theta_names=list(self.theta_names))
+        doc.update(self.extra)
+        return doc
+
+
+class _Layout:
+    """Where each quantity sits in a row of a block (one float64 row per sample)."""
+
+    def __init__(self, spec: RunSpec) -> None:
+        n, nu = len(spec.joint_names), len(spec.input_names)
+        n_p = n if spec.pressures else 0
+        n_a, n_t, n_i = len(spec.adapted_links), len(spec.theta_names), int(spec.estimator)
+        offset = 0
+
+        def take(width: int) -> slice:
+            nonlocal offset
+            s = slice(offset, offset + width)
+            offset += width
+            return s
+
+        self.t = take(1)
+        self.q, self.qd, self.pp, self.pm, self.goal = take(n), take(n), take(n_p), take(n_p), take(n)
+        self.u, self.step, self.latency, self.payload = take(nu), take(1), take(1), take(1)
+        self.q_ref, self.omega, self.theta, self.inertia = take(n_a), take(n_a), take(n_t), take(n_i)
+        self.width = offset
+        self.n, self.n_a, self.n_t, self.n_i = n, n_a, n_t, n_i
+        names, inputs = list(spec.joint_names), list(spec.input_names)
+        links = list(spec.adapted_links)
+        deg = np.rad2deg
+        # (entity, slice, series names, conversion): the layout of console.recording
+        self.entities: list[tuple[str, slice, list[str], Callable[[np.ndarray], np.ndarray] | None]] = [
+            ("plant/q_deg", self.q, names, deg),
+            ("plant/qd_deg_s", self.qd, names, deg),
+            ("plant/p_plus_kpa", self.pp, names, None),
+            ("plant/p_minus_kpa", self.pm, names, None),
+            ("plant/payload_kg", self.payload, ["payload"], None),
+            ("goal/q_deg", self.goal, names, deg),
+            ("command/u", self.u, inputs, None),
+            ("controller/step_time_us", self.step, ["step"], None),
+            ("controller/tick_latency_us", self.latency, ["latency"], None),
+            ("adaptive/q_ref_deg", self.q_ref, links, deg),
+            ("adaptive/omega_rad_s2", self.omega, links, None),
+            ("adaptive/theta", self.theta, list(spec.theta_names), None),
+            ("estimator/inertia_kg_m2", self.inertia, ["I"], None),
+        ]
+        self.entities = [e for e in self.entities if e[1].stop > e[1].start]
+
+
+class _Segment:
+    """One run's rows and events on their way to its file (loop side under the recorder's lock,
+    writer side in the writer thread only)."""
+
+    def __init__(self, seq: int, spec: RunSpec, block_rows: int) -> None:
+        self.seq = seq
+        self.spec = spec
+        self.layout = _Layout(spec)
+        self.block = np.empty((block_rows, self.layout.width))
+        self.n = 0
+        self.full: list[tuple[np.ndarray, int]] = []
+        self.pending_rows = 0
+        self.events: list[tuple[float | None, str, Any, str]] = []
+        self.last_t_s: float | None = None
+        self.ended = False
+        # writer side
+        self.rec: Any = None
+        self.path: Path | None = None
+        self.rows_written = 0
+        self.next_transform_t_s = -math.inf
+        self.urdf_joints: list[tuple[int, Any]] = []
+        self.held_events: list[tuple[float | None, str, Any, str]] = []
+
+
+@dataclass(frozen=True)
+class RecorderStatus:
+    """How recording goes.
+
+    Attributes:
+        enabled: whether the recorder records (False after an error, or when made disabled).
+        directory: where the files go.
+        current: the file being written (its name), None between runs or before the first flush.
+        current_path: its path.
+        plant, controller: the current run's.
+        rows_appended: rows the loop handed over (all runs).
+        rows_written: rows written to files (all runs).
+        rows_dropped: rows the recorder could not keep (recording stopped, or the writer fell behind).
+        events_dropped: events cut from a flood.
+        write_errors: errors while writing (the first one stops recording).
+        last_error: what went wrong last, or None.
+        files: the files this recorder wrote, oldest first.
+    """
+
+    enabled: bool
+    directory: Path
+    current: str | None
+    current_path: Path | None
+    plant: str | None
+    controller: str | None
+    rows_appended: int
+    rows_written: int
+    rows_dropped: int
+    events_dropped: int
+    write_errors: int
+    last_error: str | None
+    files: tuple[str, ...]
+
+
+def _as_td64(t_ns: np.ndarray) -> np.ndarray:
+    return np.asarray(t_ns, dtype=np.int64).view("timedelta64[ns]")
+
+
+_package_path_set = False
+
+
+def _resolve_packages() -> None:
+    """Let rerun's URDF loader find Baxter's ``package://example-robot-data/...`` meshes
+    (it looks in ``ROS_PACKAGE_PATH``); once per process."""
+    global _package_path_set
+    if _package_path_set:
+        return
+    _package_path_set = True
+    try:
+        from plant.catalog import urdf_package_root
+
+        share = str(urdf_package_root().parent)
+    except Exception:  # noqa: BLE001 - no example-robot-data: Baxter's meshes are left out
+        return
+    current = os.environ.get("ROS_PACKAGE_PATH", "")
+    if share not in current.split(os.pathsep):
+        os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(p for p in (current, share) if p)
+
+
+class RunRecorder:
+    """Writes runs to rerun files from a background thread; the loop only appends rows.
+
+    Args:
+        directory: where the files go (created when the first run is written).
+        flush_period_s: how often the writer writes and flushes (what a SIGKILL may lose).
+        block_rows: rows per preallocated block.
+        transform_rate_hz: joint transforms for the 3D view, at most this often.
+        log_urdf: log the arm's URDF (its meshes) at the start of each file.
+        min_free_bytes: stop recording when the disk has less room than this.
+
+    Call :meth:`start` (the writer thread) and :meth:`close` (ends the run, writes what is
+    left, finishes the file). :meth:`append` and :meth:`event` may be called before
+    :meth:`start`: rows wait in memory.
+    """
+
+    def __init__(
+        self,
+        directory: Path | str = DEFAULT_RECORDINGS_DIR,
+        *,
+        flush_period_s: float = FLUSH_PERIOD_S,
+        block_rows: int = BLOCK_ROWS,
+        transform_rate_hz: float = TRANSFORM_RATE_HZ,
+        log_urdf: bool = True,
+        min_free_bytes: int = MIN_FREE_BYTES,
+    ) -> None:
+        if not (flush_period_s > 0.0 and math.isfinite(flush_period_s)):
+            raise ValueError(f"flush_period_s must be a positive number of seconds, got {flush_period_s}")
+        if block_rows < 1:
+            raise ValueError(f"block_rows must be >= 1, got {block_rows}")
+        self._directory = Path(directory)
+        self._flush_period_s = float(flush_period_s)
+        self._block_rows = int(block_rows)
+        self._transform_period_s = 1.0 / transform_rate_hz if transform_rate_hz > 0 else math.inf
+        self._log_urdf = bool(log_urdf)
+        self._min_free_bytes = int(min_free_bytes)
+
+        self._lock = threading.Lock()  # the loop side: current segment, ended segments, counters
+        self._segment: _Segment | None = None
+        self._ended: list[_Segment] = []
+        self._seq = 0
+        self._enabled = True
+        self._rows_appended = 0
+        self._rows_dropped = 0
+        self._events_dropped = 0
+
+        self._status_lock = threading.Lock()  # the writer side: what was written
+        self._rows_written = 0
+        self._write_errors = 0
+        self._last_error: str | None = None
+        self._files: list[str] = []
+        self._current: _Segment | None = None  # the segment whose file is open
+        self._live: dict[int, tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], int]] = {}
+        self._finished_metrics: collections.OrderedDict[str, dict] = collections.OrderedDict()
+        self._metrics_cache: tuple[tuple[int, int], dict] | None = None
+
+        self._write_lock = threading.Lock()  # one writer pass at a time (the thread, or flush())
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._urdf_cache: dict[Path, Any] = {}
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def directory(self) -> Path:
+        """Where the files go."""
+        return self._directory
+
+    @property
+    def flush_period_s(self) -> float:
+        """How often the writer writes and flushes, s."""
+        return self._flush_period_s
+
+    def start(self) -> None:
+        """Start the writer thread (idempotent)."""
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._writer, name="softarm-recorder", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """End the current run, write everything left and finish the files (idempotent)."""
+        self.end_run()
+        self._stop.set()
+        self._wake.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=timeout_s)
+            if thread.is_alive():
+                logger.warning("the recorder did not finish writing within %.1f s", timeout_s)
+                return
+        self.flush()  # without a thread (never started): write here
+
+    def flush(self) -> None:
+        """Write and flush everything appended so far, now, in the caller's thread (waits for a
+        writer pass in progress). The loop is not held up: it keeps appending meanwhile."""
+        self._write_pass()
+
+    # ------------------------------------------------------------------ the loop side
+
+    def start_run(self, spec: RunSpec) -> None:
+        """End the current run (its file is finished by the writer) and start ``spec``'s.
+
+        Cheap (allocates one block; no I/O): the loop thread may call it."""
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        segment = _Segment(seq, spec, self._block_rows)  # allocation outside the lock
+        with self._lock:
+            old, self._segment = self._segment, segment
+            if old is not None:
+                self._end_locked(old)
+        if old is not None:
+            self._wake.set()  # finish the old file soon
+
+    def end_run(self) -> None:
+        """End the current run (no new rows until :meth:`start_run`)."""
+        with self._lock:
+            old, self._segment = self._segment, None
+            if old is not None:
+                self._end_locked(old)
+
+    def _end_locked(self, segment: _Segment) -> None:
+        if segment.n:
+            segment.full.append((segment.block, segment.n))
+        segment.block, segment.n = np.empty((0, segment.layout.width)), 0
+        segment.ended = True
+        self._ended.append(segment)
+
+    def append(
+        self,
+        t_s: float,
+        q_rad: np.ndarray,
+        qd_rad_s: np.ndarray,
+        p_plus_kpa: np.ndarray,
+        p_minus_kpa: np.ndarray,
+        q_goal_rad: np.ndarray,
+        u: np.ndarray,
+        step_time_us: float,
+        latency_us: float,
+        payload_kg: float,
+        q_ref_rad: np.ndarray | None = None,
+        omega_rad_s2: np.ndarray | None = None,
+        theta: np.ndarray | None = None,
+        inertia_kg_m2: float | None = None,
+    ) -> bool:
+        """Copy one row into the current run's block; False when it was dropped (no run,
+        recording stopped, or the writer is too far behind). Never blocks on I/O.
+
+        Columns the run does not have (pressures on Baxter, adaptive ones outside an
+        adaptive mode) are ignored; adaptive values missing in an adaptive run (a tick that
+        faulted) are NaN."""
+        with self._lock:
+            seg = self._segment
+            if seg is None or not self._enabled or seg.pending_rows >= MAX_PENDING_ROWS:
+                self._rows_dropped += 1
+                return False
+            lay = seg.layout
+            row = seg.block[seg.n]
+            row[0] = t_s
+            row[lay.q] = q_rad
+            row[lay.qd] = qd_rad_s
+            if lay.pp.stop > lay.pp.start:
+                row[lay.pp] = p_plus_kpa
+                row[lay.pm] = p_minus_kpa
+            row[lay.goal] = q_goal_rad
+            row[lay.u] = u
+            row[lay.step] = step_time_us
+            row[lay.latency] = latency_us
+            row[lay.payload] = payload_kg
+            if lay.n_a:
+                if q_ref_rad is not None and len(q_ref_rad) == lay.n_a and len(omega_rad_s2) == lay.n_a:
+                    row[lay.q_ref] = q_ref_rad
+                    row[lay.omega] = omega_rad_s2
+                else:
+                    row[lay.q_ref] = np.nan
+                    row[lay.omega] = np.nan
+            if lay.n_t:
+                row[lay.theta] = theta if theta is not None and len(theta) == lay.n_t else np.nan
+            if lay.n_i:
+                row[lay.inertia] = np.nan if inertia_kg_m2 is None else inertia_kg_m2
+            seg.n += 1
+            seg.pending_rows += 1
+            seg.last_t_s = t_s
+            self._rows_appended += 1
+            if seg.n == len(seg.block):  # full: hand it over, start another (rare: ~every 1.7 s)
+                seg.full.append((seg.block, seg.n))
+                seg.block, seg.n = np.empty((self._block_rows, lay.width)), 0
+        return True
+
+    def event(self, kind: str, text: str | Callable[[], str], *, t_s: float | None = None, level: str = "INFO") -> None:
+        """Log an event of ``kind`` (events/<kind>) in the current run at sim time ``t_s``
+        (default: the run's latest row). ``text`` may be a function, called in the writer
+        thread (so the loop thread does not format). Dropped between runs."""
+        with self._lock:
+            seg = self._segment
+            if seg is None or not self._enabled:
+                return
+            if len(seg.events) >= _MAX_EVENTS_PER_RUN_PASS:
+                self._events_dropped += 1
+                return
+            seg.events.append((t_s if t_s is not None else seg.last_t_s, kind, text, level))
+
+    # ------------------------------------------------------------------ queries
+
+    def current_name(self) -> str | None:
+        """The name of the file being written now (None before the current run's first write)."""
+        with self._status_lock:
+            seg = self._current
+            return None if seg is None or seg.path is None or seg.ended else seg.path.name
+
+    def is_current(self, name: str) -> bool:
+        """Whether ``name`` is the file being written (or about to be finished)."""
+        with self._status_lock:
+            seg = self._current
+            return seg is not None and seg.path is not None and seg.path.name == name
+
+    def status(self) -> RecorderStatus:
+        """Counters and the current file."""
+        with self._lock:
+            enabled, appended = self._enabled, self._rows_appended
+            dropped, events_dropped = self._rows_dropped, self._events_dropped
+            live_seg = self._segment
+        with self._status_lock:
+            seg = self._current
+            open_seg = seg if seg is not None and not seg.ended else None
+            spec = live_seg.spec if live_seg is not None else None
+            return RecorderStatus(
+                enabled=enabled,
+                directory=self._directory,
+                current=open_seg.path.name if open_seg is not None and open_seg.path is not None else None,
+                current_path=open_seg.path if open_seg is not None else None,
+                plant=spec.plant if spec else None,
+                controller=spec.controller if spec else None,
+                rows_appended=appended,
+                rows_written=self._rows_written,
+                rows_dropped=dropped,
+                events_dropped=events_dropped,
+                write_errors=self._write_errors,
+                last_error=self._last_error,
+                files=tuple(self._files),
+            )
+
+    def live_metrics(self) -> dict | None:
+        """The current run's metrics as of the last write: ``{"name", "duration_s", "samples",
+        "goal_kind", "links", "joints"}`` (:func:`console.recording.series_metrics` on the
+        arrays written), or None when no run is being written."""
+        with self._status_lock:
+            seg = self._current
+            if seg is None or seg.path is None or seg.ended:
+                return None
+            return self._metrics_of(seg)
+
+    def finished_metrics(self, name: str) -> dict | None:
+        """The live metrics of a run this recorder finished (by file name), as they were at its end."""
+        with self._status_lock:
+            doc = self._finished_metrics.get(name)
+            return None if doc is None else json.loads(json.dumps(doc))
+
+    def _metrics_of(self, seg: _Segment) -> dict:
+        """(status lock held) the metrics of ``seg``'s written rows, cached per row count."""
+        from console.recording import series_metrics
+
+        t_parts, q_parts, g_parts, rows = self._live.get(seg.seq, ([], [], [], 0))
+        key = (seg.seq, rows)
+        if self._metrics_cache is not None and self._metrics_cache[0] == key:
+            return json.loads(json.dumps(self._metrics_cache[1]))
+        if rows:
+            t_ns = np.concatenate(t_parts)
+            doc = series_metrics(t_ns, np.concatenate(q_parts), np.concatenate(g_parts), seg.spec.joint_names)
+            duration = float((t_ns.max() - t_ns.min()) * 1e-9)
+        else:
+            doc, duration = {"goal_kind": "none", "links": {}, "joints": {}}, 0.0
+        doc = {"name": seg.path.name if seg.path else None, "duration_s": duration, "samples": rows,
+               "complete": rows < MAX_LIVE_ROWS, **doc}
+        self._metrics_cache = (key, doc)
+        return json.loads(json.dumps(doc))
+
+    # ------------------------------------------------------------------ the writer
+
+    def _writer(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(self._flush_period_s)
+            self._wake.clear()
+            self._write_pass()
+        self._write_pass()
+
+    def _write_pass(self) -> None:
+        """Take what the loop appended (under the lock: pointer swaps only) and write it."""
+        with self._write_lock:
+            seg = self._segment
+            spare = np.empty((self._block_rows, seg.layout.width)) if seg is not None else None
+            with self._lock:
+                ended, self._ended = self._ended, []
+                # (segment, its rows, its events, whether it had ended when taken: then this is its last pass)
+                work: list[tuple[_Segment, list[tuple[np.ndarray, int]], list, bool]] = []
+                for s in ended:
+                    work.append((s, s.full, s.events, True))
+                    s.full, s.events, s.pending_rows = [], [], 0
+                seg = self._segment
+                if seg is not None:
+                    blocks = seg.full
+                    if seg.n:
+                        if spare is None or spare.shape[1] != seg.layout.width:
+                            spare = np.empty((self._block_rows, seg.layout.width))
+                        blocks = blocks + [(seg.block, seg.n)]
+                        seg.block, seg.n = spare, 0
+                    work.append((seg, blocks, seg.events, False))
+                    seg.full, seg.events, seg.pending_rows = [], [], 0
+                enabled = self._enabled
+            for s, blocks, events, last in work:
+                if not enabled:
+                    self._drop(s, blocks, last)
+                    continue
+                try:
+                    self._write_segment(s, blocks, events, last)
+                except Exception as err:  # noqa: BLE001 - the loop goes on; recording stops
+                    self._fail(s, err)
+                    enabled = False
+                    self._drop(s, blocks, last)
+
+    def _drop(self, seg: _Segment, blocks: list[tuple[np.ndarray, int]], last: bool) -> None:
+        with self._lock:
+            self._rows_dropped += sum(n for _b, n in blocks)
+        if last:
+            self._close_stream(seg)
+
+    def _fail(self, seg: _Segment, err: BaseException) -> None:
+        message = f"{type(err).__name__}: {err}"
+        where = seg.path or self._directory
+        logger.error("recording %s stopped: %s (the control loop goes on)", where, message, exc_info=err)
+        with self._lock:
+            self._enabled = False
+        with self._status_lock:
+            self._write_errors += 1
+            self._last_error = f"{where}: {message}"
+        self._close_stream(seg)
+
+    def _check_disk(self) -> None:
+        try:
+            free = shutil.disk_usage(self._directory).free
+        except OSError:
+            return
+        if free < self._min_free_bytes:
+            raise OSError(f"disk almost full ({free / 1e6:.0f} MB left, {self._min_free_bytes / 1e6:.0f} MB "
+                          "needed); recording stopped")
+
+    def _write_segment(self, seg: _Segment, blocks: list[tuple[np.ndarray, int]], events: list, last: bool) -> None:
+        """Write ``seg``'s rows and events; ``last``: the run had ended when they were taken,
+        so nothing follows and the file is finished (a run that ends meanwhile gets one more pass)."""
+        rows = [b[:n] for b, n in blocks if n]
+        events = seg.held_events + list(events)
+        seg.held_events = []
+        if seg.rec is None:
+            if not rows:
+                if last:
+                    return  # a run without a single row: no file
+                seg.held_events = events  # wait for the run's first row
+                return
+            self._open(seg, rows[0][0, 0])
+        self._check_disk()
+        if rows:
+            self._send_rows(seg, np.concatenate(rows) if len(rows) > 1 else rows[0])
+        if events:
+            self._send_events(seg, events)
+        seg.rec.flush(timeout_sec=10.0)
+        if last:
+            self._close_stream(seg)
+
+    def _open(self, seg: _Segment, first_t_s: float) -> None:
+        import rerun as rr
+
+        spec = seg.spec
+        self._directory.mkdir(parents=True, exist_ok=True)
+        self._check_disk()
+        name = recording_file_name(spec.started_wall_s or time.time(), spec.plant, spec.controller)
+        path = self._directory / name
+        k = 1
+        while path.exists():
+            k += 1
+            path = self._directory / f"{name[: -len('.rrd')]}-{k}.rrd"
+        rec = rr.RecordingStream("softarm", recording_id=f"live-{path.stem}")
+        rec.save(str(path))
+        seg.rec, seg.path = rec, path
+        with self._status_lock:
+            self._current = seg
+            self._files.append(path.name)
+            self._live[seg.seq] = ([], [], [], 0)
+        rec.log("meta/run", rr.TextDocument(json.dumps(spec.meta(path.name), indent=2), media_type="text/markdown"),
+                static=True)
+        for entity, _s, names, _f in seg.layout.entities:
+            rec.log(entity, rr.SeriesLines(names=names), static=True)
+        if self._log_urdf and spec.urdf_path is not None:
+            self._log_robot(seg, Path(spec.urdf_path))
+        logger.info("recording %s", path)
+
+    def _log_robot(self, seg: _Segment, urdf_path: Path) -> None:
+        """The arm's URDF (rerun's loader: meshes, static joint transforms) and which of its
+        joints the rows move. A URDF rerun cannot load is logged and left out (the series stay)."""
+        from rerun.urdf import UrdfTree
+
+        try:
+            _resolve_packages()
+            tree = self._urdf_cache.get(urdf_path)
+            if tree is None:
+                tree = self._urdf_cache[urdf_path] = UrdfTree.from_file_path(urdf_path)
+            tree.log_urdf_to_recording(seg.rec)
+        except Exception as err:  # noqa: BLE001 - a 3D view is a nicety, the data are not
+            logger.warning("recording %s without the 3D arm: %s cannot be loaded (%s)", seg.path, urdf_path, err)
+            return
+        for j, name in enumerate(seg.spec.joint_names):
+            joint = tree.get_joint_by_name(name)
+            if joint is not None and joint.joint_type != "fixed":
+                seg.urdf_joints.append((j, joint))
+
+    def _send_rows(self, seg: _Segment, data: np.ndarray) -> None:
+        import rerun as rr
+
+        lay = seg.layout
+        t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
+        times = [rr.TimeColumn("time", duration=_as_td64(t_ns))]
+        sent: dict[str, np.ndarray] = {}
+        for entity, s, _names, convert in lay.entities:
+            values = data[:, s]
+            values = convert(values) if convert is not None else values
+            values = np.ascontiguousarray(values, dtype=np.float64)
+            sent[entity] = values
+            seg.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
+        if seg.urdf_joints:
+            t = data[:, 0]
+            pick = []
+            for i, t_i in enumerate(t):
+                if t_i >= seg.next_transform_t_s:
+                    pick.append(i)
+                    seg.next_transform_t_s = t_i + self._transform_period_s - 1e-9
+            if pick:
+                tf_times = [rr.TimeColumn("time", duration=_as_td64(t_ns[pick]))]
+                q = data[pick][:, lay.q]
+                for j, joint in seg.urdf_joints:
+                    columns = joint.compute_transform_columns(q[:, j].tolist(), clamp=False)
+                    seg.rec.send_columns(f"transforms/{joint.name}", indexes=tf_times, columns=columns)
+        with self._status_lock:
+            self._rows_written += len(t_ns)
+            seg.rows_written += len(t_ns)
+            t_parts, q_parts, g_parts, rows = self._live.get(seg.seq, ([], [], [], 0))
+            if rows < MAX_LIVE_ROWS:
+                t_parts.append(t_ns)
+                q_parts.append(sent["plant/q_deg"])
+                g_parts.append(sent["goal/q_deg"])
+                self._live[seg.seq] = (t_parts, q_parts, g_parts, rows + len(t_ns))
+
+    def _send_events(self, seg: _Segment, events: list) -> None:
+        import rerun as rr
+
+        by_kind: dict[str, tuple[list[int], list[str], list[str]]] = {}
+        for t_s, kind, text, level in events:
+            if callable(text):
+                try:
+                    text = text()
+                except Exception as err:  # noqa: BLE001
+                    text = f"(event text failed: {type(err).__name__}: {err})"
+            t_ns = int(round((t_s if t_s is not None else 0.0) * 1e9))
+            bucket = by_kind.setdefault(_slug(kind), ([], [], []))
+            bucket[0].append(t_ns)
+            bucket[1].append(str(text))
+            bucket[2].append(level)
+        for kind, (t_ns, texts, levels) in by_kind.items():
+            seg.rec.send_columns(
+                f"events/{kind}",
+                indexes=[rr.TimeColumn("time", duration=_as_td64(np.array(t_ns, dtype=np.int64)))],
+                columns=rr.TextLog.columns(text=texts, level=levels),
+            )
+
+    def _close_stream(self, seg: _Segment) -> None:
+        """Finish ``seg``'s file (flush, footer) and remember its live metrics."""
+        rec, seg.rec = seg.rec, None
+        if rec is None:
+            return
+        try:
+            rec.flush(timeout_sec=10.0)
+            rec.disconnect()
+        except Exception as err:  # noqa: BLE001
+            logger.warning("finishing %s: %s", seg.path, err)
+        with self._status_lock:
+            if seg.path is not None:
+                self._finished_metrics[seg.path.name] = self._metrics_of(seg)
+                while len(self._finished_metrics) > 32:
+                    self._finished_metrics.popitem(last=False)
+            self._live.pop(seg.seq, None)
+            if self._current is seg:
+                self._current = None
+        logger.info("recording %s finished (%d rows)", seg.path, seg.rows_written)
+
+
+# ---------------------------------------------------------------------- the loop's side
+
+
+class LoopFeed:
+    """What the runtime's loop thread calls each control tick (and, without ticks, at the
+    control rate): it starts a new run when the loop or its mode changed, logs the changes
+    it sees since the last row as events, and appends the row. Never raises: an error is
+    logged once and counted, and after ten the feed stops.
+
+    Args:
+        recorder: the recorder rows go to.
+        extra_meta: more fields for each run's meta/run (e.g. the seed).
+    """
+
+    def __init__(self, recorder: RunRecorder, *, extra_meta: dict | None = None) -> None:
+        self.recorder = recorder
+        self._extra = dict(extra_meta or {})
+        self._loop: Any = None
+        self._mode: str | None = None
+        self._period_s = 0.0
+        self._next_sample_t_s = -math.inf
+        self._weights: Any = None
+        self._goal: Any = None
+        self._payload: float | None = None
+        self._estop: bool | None = None
+        self._law: str | None = None
+        self._gains: Any = None
+        self._counts: tuple[int, int] = (0, 0)
+        self._errors = 0
+        self._previous: str | None = None
+
+    @property
+    def errors(self) -> int:
+        """Errors the feed caught (it stops after ten)."""
+        return self._errors
+
+    def start(self) -> None:
+        """Start the recorder's writer; the next row starts a new run (also after a :meth:`close`)."""
+        self._loop = self._mode = None
+        self._next_sample_t_s = -math.inf
+        self.recorder.start()
+
+    def close(self) -> None:
+        """End the run and finish its file (the loop thread has stopped)."""
+        self.recorder.close()
+
+    def due(self, t_s: float) -> bool:
+        """Whether a sample row is due at sim time ``t_s`` (open loop, e-stop: no ticks)."""
+        return t_s >= self._next_sample_t_s - 1e-9
+
+    def row(
+        self,
+        loop: Any,
+        m: Any,
+        t_goal_s: float,
+        u: np.ndarray,
+        step_s: float | None,
+        latency_s: float | None,
+        payload_kg: float,
+        estop: bool,
+        estop_reason: str | None,
+    ) -> None:
+        """One row: measurement ``m``, the goal at ``t_goal_s``, the input written ``u``, the
+        controller step and the read-to-write latency in seconds (None without a tick)."""
+        if self._errors >= 10:
+            return
+        try:
+            self._row(loop, m, t_goal_s, u, step_s, latency_s, payload_kg, estop, estop_reason)
+        except Exception:  # noqa: BLE001 - the loop must never die for a recording
+            self._errors += 1
+            if self._errors == 1 or self._errors == 10:
+                logger.exception("recording a row failed (%d); %s", self._errors,
+                                 "recording stops" if self._errors == 10 else "going on")
+
+    def _row(self, loop, m, t_goal_s, u, step_s, latency_s, payload_kg, estop, estop_reason) -> None:
+        rec = self.recorder
+        mode = loop.active_mode
+        t_s = float(m.t_s)
+        if loop is not self._loop or mode != self._mode:
+            self._new_run(loop, mode, t_s, payload_kg, estop)
+        self._changes(loop, t_s, payload_kg, estop, estop_reason)
+        telemetry, inertia = loop.telemetry_now()
+        nan = math.nan
+        # a tick's goal is the one its controller step tracked (computed once, in run_tick)
+        q_goal = getattr(loop, "last_q_goal", None) if step_s is not None else None
+        rec.append(
+            t_s, m.q_rad, m.qd_rad_s, m.p_plus_kpa, m.p_minus_kpa,
+            q_goal if q_goal is not None else loop.q_goal(t_goal_s), u,
+            nan if step_s is None else step_s * 1e6, nan if latency_s is None else latency_s * 1e6, payload_kg,
+            None if telemetry is None else telemetry.q_ref_rad,
+            None if telemetry is None else telemetry.omega_rad_s2,
+            None if telemetry is None else telemetry.theta,
+            inertia,
+        )
+        # the next sample row is due a period after this one's schedule (so that, on 1 ms physics
+        # steps, samples keep the control rate on average), or a period from now when behind
+        nxt = self._next_sample_t_s + self._period_s
+        self._next_sample_t_s = nxt if nxt > t_s + 1e-9 else t_s + self._period_s
+
+    def _new_run(self, loop, mode: str, t_s: float, payload_kg: float, estop: bool) -> None:
+        from controllers.adaptive import AdaptiveMPC
+        from controllers.inertia import EstimatingMPC
+        from plant.interface import InputKind
+
+        info = loop.info
+        controller = loop.controller_now
+        adapted: tuple[str, ...] = ()
+        theta_names: tuple[str, ...] = ()
+        law = None
+        if isinstance(controller, AdaptiveMPC):
+            adapted = tuple(info.joint_names[j] for j in controller.joints)
+            theta_names = tuple(f"{adapted[i]}:{element}" for i, link in enumerate(controller.parameter_layout())
+                                for element in link)
+            law = controller.law
+        spec = RunSpec(
+            plant=info.name,
+            controller=mode,
+            joint_names=tuple(info.joint_names),
+            input_names=tuple(info.input_names),
+            pressures=info.input_kind == InputKind.PRESSURE,
+            adapted_links=adapted,
+            theta_names=theta_names,
+            estimator=isinstance(controller, EstimatingMPC),
+            urdf_path=getattr(info, "urdf_path", None),
+            control_rate_hz=float(loop.spec.rate_hz),
+            law=law,
+            started_wall_s=time.time(),
+            previous=self._previous,
+            extra=self._extra,
+        )
+        self.recorder.start_run(spec)
+        self._previous = f"{info.name}/{mode}"
+        self._loop, self._mode = loop, mode
+        self._period_s = float(loop.spec.period_s)
+        self._weights, self._goal = loop.active_weights, loop.goal
+        self._payload, self._estop = payload_kg, estop
+        self._law = law
+        self._gains = getattr(controller, "gains", None) if adapted else None
+        faults, failures, _last = loop.fault_counts()
+        self._counts = (faults, failures)
+        weights, goal = self._weights, self._goal
+        previous = spec.previous
+        self.recorder.event(
+            "run",
+            lambda: (f"run started: {spec.plant}, controller {spec.controller}"
+                     + (f", law {law}" if law else "") + (f" (previous run: {previous})" if previous else "")
+                     + f"; payload {payload_kg:g} kg" + ("; E-STOP ENGAGED" if estop else "")
+                     + f"; weights {_weights_text(weights)}; goal {_goal_text(goal)}"),
+            t_s=t_s,
+        )
+
+    def _changes(self, loop, t_s: float, payload_kg: float, estop: bool, reason: str | None) -> None:
+        rec = self.recorder
+        weights = loop.active_weights
+        if weights is not self._weights:
+            old, self._weights = self._weights, weights
+            rec.event("gains", lambda: f"MPC weights changed: {_weights_diff(old, weights)}", t_s=t_s)
+        goal = loop.goal
+        if goal is not self._goal:
+            self._goal = goal
+            if goal.script is None:
+                rec.event("goal", lambda: f"goal stopped; holding {_deg_list(goal.hold_rad)} deg", t_s=t_s)
+            else:
+                rec.event("goal", lambda: f"goal script started ({goal.kind}{', repeating' if goal.repeat else ''}):\n"
+                                          f"{goal.text() or ''}", t_s=t_s)
+        if payload_kg != self._payload:
+            old_kg, self._payload = self._payload, payload_kg
+            rec.event("payload", f"payload {old_kg:g} kg -> {payload_kg:g} kg", t_s=t_s)
+        if estop != self._estop:
+            self._estop = estop
+            if estop:
+                rec.event("estop", f"EMERGENCY STOP engaged ({reason or 'operator'})", t_s=t_s, level="CRITICAL")
+            else:
+                rec.event("estop", "emergency stop cleared", t_s=t_s, level="WARN")
+        controller = loop.controller_now
+        if self._law is not None:
+            law = getattr(controller, "law", None)
+            if law != self._law:
+                rec.event("law", f"adaptive law {self._law} -> {law}", t_s=t_s)
+                self._law = law
+        if self._gains is not None:
+            gains = getattr(controller, "gains", None)
+            if gains is not None and gains is not self._gains:
+                old_gains, self._gains = self._gains, gains
+                rec.event("adaptive_gains", lambda: f"adaptive gains changed: {_model_diff(old_gains, gains)}",
+                          t_s=t_s)
+        faults, failures, last = loop.fault_counts()
+        if (faults, failures) != self._counts:
+            old_faults, old_failures = self._counts
+            self._counts = (faults, failures)
+            if faults > old_faults:
+                rec.event("fault", f"controller fault ({faults} in this run): {last}", t_s=t_s, level="ERROR")
+            if failures > old_failures:
+                rec.event("solver", f"solver failures: {failures} in this run (+{failures - old_failures})",
+                          t_s=t_s, level="WARN")
+
+
+def _deg_list(rad: Any) -> str:
+    return ", ".join(f"{v:.2f}" for v in np.rad2deg(np.asarray(rad, dtype=float)))
+
+
+def _weights_text(weights: Any) -> str:
+    try:
+        return json.dumps({k: [round(float(x), 6) for x in v] for k, v in weights.model_dump().items()})
+    except Exception:  # noqa: BLE001
+        return repr(weights)
+
+
+def _model_diff(old: Any, new: Any) -> str:
+    """The fields of two pydantic models that differ, ``name: old -> new``."""
+    try:
+        a, b = old.model_dump(mode="json"), new.model_dump(mode="json")
+    except Exception:  # noqa: BLE001
+        return repr(new)
+    changed = [f"{k}: {json.dumps(a.get(k))} -> {json.dumps(v)}" for k, v in b.items() if a.get(k) != v]
+    return "; ".join(changed) or "(no change)"
+
+
+def _weights_diff(old: Any, new: Any) -> str:
+    return _model_diff(old, new) if old is not None else _weights_text(new)
+
+
+def _goal_text(goal: Any) -> str:
+    if goal is None:
+        return "none"
+    if goal.script is None:
+        return f"hold {_deg_list(goal.hold_rad)} deg"
+    return f"{goal.kind} script: {goal.text() or ''}"
