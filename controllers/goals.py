@@ -3,7 +3,11 @@
 A goal script maps time ``t_s`` (s, from the start of the run) to ``q_goal``
 (rad, one value per joint). Two kinds cover the thesis's experiments: step
 sequences (Tables 3.2, 4.2, 4.3; Fig 3.8 steps King Louie by 40 deg) and sine
-trajectories (Fig 4.12, Table 4.3 "Sine"). Pure numpy: no I/O, no clocks.
+trajectories (Fig 4.12, Table 4.3 "Sine"). A step sequence may also carry
+payload events, which makes it a pick-and-place script (Fig 4.11): a sequence
+of poses with "grasp" (attach a payload) and "release" (detach it) at given
+times. Pure numpy: no I/O, no clocks; whoever runs the script carries out its
+events.
 
 In the Python API joints are 0-based indices. In the text format they are
 named by joint name or by link number counted from 1, as in the thesis.
@@ -21,6 +25,13 @@ are allowed. A script is either step lines or one sine line::
     step t=10 q3=-40deg 4=0.2rad # or by link number (N or qN, from 1)
     end t=15s                    # optional: run length
 
+    # pick and place: poses as steps, with payload events
+    step t=0s q=0,30,20,0 deg    # reach over the object
+    grasp t=6s payload=3lb       # attach 3 lb (or payload=1.36kg)
+    step t=6s q=0,60,20,0 deg    # lift and carry
+    release t=14s                # detach it
+    end t=20s
+
     sine joints=2,3 amplitude=20deg period=8s offset=0 phase=0deg
     end t=40s
 
@@ -30,7 +41,9 @@ applies to the elements without their own unit), or as a bare word on the line
 (``deg``), which applies to every angle on the line without one; a zero needs
 no unit. Step times must increase; without ``end`` the run lasts one more hold
 of the last interval (a single step needs ``end``); a sine without ``end``
-lasts one period. Sine fields: ``joints`` (required), ``amplitude`` (one value,
+lasts one period. ``grasp`` (fields ``t`` and ``payload``, in ``lb`` or ``kg``,
+> 0) and ``release`` (field ``t``) go with step lines only, at times within the
+run; they may come in any order among the steps. Sine fields: ``joints`` (required), ``amplitude`` (one value,
 or one per listed joint), ``period`` (> 0), ``offset`` (the goal of every
 joint about which the listed ones swing: one value or one per joint, default
 0), ``phase`` (one value or one per listed joint, default 0). Errors raise
@@ -47,7 +60,10 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
+from plant.catalog import LB_KG
+
 __all__ = [
+    "GoalEvent",
     "GoalScript",
     "GoalScriptError",
     "Segment",
@@ -57,6 +73,7 @@ __all__ = [
 ]
 
 AngleUnit = Literal["deg", "rad"]
+EventKind = Literal["grasp", "release"]
 
 
 class Segment(NamedTuple):
@@ -67,11 +84,29 @@ class Segment(NamedTuple):
     q_goal_rad: np.ndarray
 
 
+class GoalEvent(NamedTuple):
+    """A payload event of a pick-and-place script, at script time ``t_s``.
+
+    ``grasp`` attaches ``payload_kg`` (> 0) at the end effector; ``release``
+    detaches whatever is held (``payload_kg`` 0). The thesis's pick-and-place
+    (Fig 4.11) attaches 3 lb at about 90 s and removes it at about 210 s.
+    """
+
+    t_s: float
+    kind: EventKind
+    payload_kg: float = 0.0
+
+
 class GoalScript(ABC):
-    """A goal ``q_goal(t)`` in rad for ``n_joints`` joints; ``duration_s`` is the run length it suggests."""
+    """A goal ``q_goal(t)`` in rad for ``n_joints`` joints; ``duration_s`` is the run length it suggests.
+
+    ``events`` are the script's payload events in time order (empty unless a
+    pick-and-place script says otherwise).
+    """
 
     n_joints: int
     duration_s: float
+    events: tuple[GoalEvent, ...] = ()
 
     def __call__(self, t_s: float) -> np.ndarray:
         """The goal at one time, shape (n_joints,), rad."""
@@ -100,6 +135,9 @@ class StepSequence(GoalScript):
     duration_s : float, optional
         Run length, at least the last step time. Default: the last step time
         plus the last interval between steps (required for a single step).
+    events : sequence of GoalEvent, optional
+        Payload events (grasp, release) at times within ``[0, duration_s]``;
+        kept sorted by time (stable: events at one time keep their order).
     """
 
     def __init__(
@@ -108,6 +146,7 @@ class StepSequence(GoalScript):
         targets_rad: ArrayLike,
         initial_rad: ArrayLike | None = None,
         duration_s: float | None = None,
+        events: Sequence[GoalEvent] = (),
     ) -> None:
         times = _finite_array("times_s", times_s)
         if times.ndim != 1 or times.size == 0:
@@ -137,6 +176,7 @@ class StepSequence(GoalScript):
         self.initial_rad = _frozen(initial)
         self.n_joints = n
         self.duration_s = duration_s
+        self.events = _checked_events(events, duration_s)
         self._table_rad = np.vstack([initial, targets])
 
     @classmethod
@@ -191,11 +231,13 @@ class StepSequence(GoalScript):
         return [Segment(float(t0), float(t1), q.copy()) for t0, t1, q in zip(self.times_s, ends, self.targets_rad)]
 
     def to_text(self, angle_unit: AngleUnit = "deg") -> str:
-        """``initial``, ``step`` and ``end`` lines, every joint given with ``q=``."""
+        """``initial``, ``step``, ``grasp``/``release`` and ``end`` lines in time order
+        (a step before an event at the same time), every joint given with ``q=``."""
+        timed = [(float(t), 0, k, f"step t={_fmt(t)}s q={_fmt_angles(q, angle_unit)}")
+                 for k, (t, q) in enumerate(zip(self.times_s, self.targets_rad))]
+        timed += [(e.t_s, 1, k, _event_text(e)) for k, e in enumerate(self.events)]
         lines = [f"initial q={_fmt_angles(self.initial_rad, angle_unit)}"]
-        lines += [
-            f"step t={_fmt(t)}s q={_fmt_angles(q, angle_unit)}" for t, q in zip(self.times_s, self.targets_rad)
-        ]
+        lines += [text for *_, text in sorted(timed)]
         lines.append(f"end t={_fmt(self.duration_s)}s")
         return "\n".join(lines) + "\n"
 
@@ -306,6 +348,8 @@ _NUMBER_RE = re.compile(r"([+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:e[+-]?[0-9]+)
 _LINK_RE = re.compile(r"q?([0-9]{1,9})")
 _RAD_PER = {"deg": np.pi / 180.0, "rad": 1.0}
 _STEP_KEYS = ("t", "q")
+_PAYLOAD_RE = re.compile(r"((?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:e[+-]?[0-9]+)?)(lb|kg)")
+_COMMANDS = ("initial", "step", "grasp", "release", "sine", "end")
 
 
 class _Parser:
@@ -318,6 +362,7 @@ class _Parser:
         self.times: list[float] = []
         self.targets: list[np.ndarray] = []
         self.sine: dict | None = None
+        self.events: list[tuple[int, GoalEvent]] = []  # (line, event)
         self.end_s: float | None = None
         self.line = 0
 
@@ -333,9 +378,9 @@ class _Parser:
             command, *rest = tokens
             if self.end_s is not None:
                 raise self.error(f"nothing may follow the end line, got {command!r}")
-            handler = getattr(self, f"_{command}", None) if command in ("initial", "step", "sine", "end") else None
+            handler = getattr(self, f"_{command}", None) if command in _COMMANDS else None
             if handler is None:
-                raise self.error(f"unknown command {command!r}; expected initial, step, sine or end")
+                raise self.error(f"unknown command {command!r}; expected {', '.join(_COMMANDS[:-1])} or end")
             handler(*self.fields(rest))
         return self.build()
 
@@ -344,10 +389,22 @@ class _Parser:
             raise GoalScriptError(None, "the script has no step or sine line")
         if len(self.times) == 1 and self.end_s is None:
             raise GoalScriptError(None, "a script with a single step needs an 'end t=...' line")
+        if self.events and self.sine is not None:
+            raise GoalScriptError(self.events[0][0], "grasp and release go with step lines, not with a sine")
         try:  # what no single line decides, e.g. a default run length that overflows
             if self.sine is not None:
                 return SineTrajectory(n_joints=self.n, duration_s=self.end_s, **self.sine)
-            return StepSequence(self.times, np.array(self.targets), self.initial, self.end_s)
+            sequence = StepSequence(self.times, np.array(self.targets), self.initial, self.end_s)
+        except ValueError as error:
+            raise GoalScriptError(None, str(error)) from None
+        for line, event in self.events:
+            if event.t_s > sequence.duration_s:
+                raise GoalScriptError(
+                    line, f"{event.kind} at t={_fmt(event.t_s)}s comes after the run's end at "
+                    f"t={_fmt(sequence.duration_s)}s")
+        try:
+            return StepSequence(self.times, np.array(self.targets), self.initial, self.end_s,
+                                events=[event for _, event in self.events])
         except ValueError as error:
             raise GoalScriptError(None, str(error)) from None
 
@@ -387,6 +444,22 @@ class _Parser:
         previous = self.targets[-1] if self.targets else self.initial
         self.times.append(t)
         self.targets.append(self.assignments(fields, unit, previous))
+
+    def _grasp(self, fields: dict[str, str], unit: str | None) -> None:
+        if set(fields) != {"t", "payload"}:
+            raise self.error("'grasp' takes t and payload (e.g. 'grasp t=6s payload=3lb')")
+        match = _PAYLOAD_RE.fullmatch(fields["payload"])
+        if not match:
+            raise self.error(f"payload: {fields['payload']!r} is not a mass in lb or kg (e.g. payload=3lb)")
+        kg = float(match[1]) * (LB_KG if match[2] == "lb" else 1.0)
+        if not (np.isfinite(kg) and kg > 0.0):
+            raise self.error(f"payload must be a finite mass > 0, got {fields['payload']!r}")
+        self.events.append((self.line, GoalEvent(self.time("t", fields["t"]), "grasp", kg)))
+
+    def _release(self, fields: dict[str, str], unit: str | None) -> None:
+        if set(fields) != {"t"}:
+            raise self.error("'release' takes exactly one field, t (e.g. 'release t=14s')")
+        self.events.append((self.line, GoalEvent(self.time("t", fields["t"]), "release")))
 
     def _end(self, fields: dict[str, str], unit: str | None) -> None:
         if set(fields) != {"t"}:
@@ -493,6 +566,29 @@ def _finite_array(name: str, value: ArrayLike) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} must be finite")
     return array
+
+
+def _checked_events(events: Sequence[GoalEvent], duration_s: float) -> tuple[GoalEvent, ...]:
+    """``events`` validated (kind, time within ``[0, duration_s]``, payload) and sorted by time."""
+    checked = []
+    for event in events:
+        t, kind, kg = float(event.t_s), event.kind, float(event.payload_kg)
+        if kind not in ("grasp", "release"):
+            raise ValueError(f"event kind must be 'grasp' or 'release', got {kind!r}")
+        if not (np.isfinite(t) and 0.0 <= t <= duration_s):
+            raise ValueError(f"{kind} at t={t} s lies outside the run [0, {duration_s}] s")
+        if kind == "grasp" and not (np.isfinite(kg) and kg > 0.0):
+            raise ValueError(f"grasp at t={t} s needs a payload > 0 kg, got {kg}")
+        if kind == "release" and kg != 0.0:
+            raise ValueError(f"release at t={t} s takes no payload, got {kg} kg")
+        checked.append(GoalEvent(t, kind, kg))
+    return tuple(sorted(checked, key=lambda e: e.t_s))
+
+
+def _event_text(event: GoalEvent) -> str:
+    if event.kind == "grasp":
+        return f"grasp t={_fmt(event.t_s)}s payload={_fmt(event.payload_kg)}kg"
+    return f"release t={_fmt(event.t_s)}s"
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:

@@ -112,6 +112,8 @@ class PlantInfo:
             controlled, e.g. all of Baxter; the others stay at zero).
         max_payload_kg: largest payload the plant accepts.
         rate_hz: the physics rate of a simulated plant, or the sensor rate.
+        payload_frame: the URDF frame (link or joint) a payload attaches to, and
+        payload_offset_m: where in that frame (the viewer draws the payload there).
     """
 
     name: str
@@ -125,6 +127,8 @@ class PlantInfo:
     urdf_path: Path
     max_payload_kg: float
     rate_hz: float
+    payload_frame: str | None = None
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     extra: dict = field(default_factory=dict)
 
     @property

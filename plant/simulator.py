@@ -129,6 +129,8 @@ class SimulatedPlant:
             urdf_path=m.viewer_urdf_path,
             max_payload_kg=m.max_payload_kg,
             rate_hz=1.0 / self.config.dt_s,
+            payload_frame=m.payload_mount.frame,
+            payload_offset_m=tuple(float(v) for v in m.payload_mount.offset_m),
         )
         if self.config.initial_q_rad is not None and len(self.config.initial_q_rad) != n:
             raise ValueError(f"initial_q_rad needs {n} values for {m.name}")
