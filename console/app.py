@@ -13,7 +13,10 @@ adaptive gains by :class:`controllers.adaptive.AdaptiveGains`). A request for
 the adaptive controller's law while none runs gets 409; an unknown theta file
 404, a theta file of another plant or regressor 422 (theta untouched). While the
 emergency stop is engaged (``POST /api/estop``, latched until ``POST /api/estop/clear``)
-open-loop commands and new goals get 409.
+open-loop commands and new goals get 409. With an operator token
+(``create_app(..., token=...)``, :mod:`console.access`) a state-changing request
+without it gets 401 before anything else is looked at; presets and the gains reset
+are in :mod:`console.api_presets`.
 """
 
 from __future__ import annotations
@@ -47,7 +50,14 @@ from console.control import (
     weights_dict,
 )
 from console.goal import LiveGoal, build_sine, build_steps, parse_goal_text, resolve_joints
+from console.access import install_operator_token
+from console.api_presets import presets_router
+from console.api_recordings import RerunWebViewer, recordings_router
+from console.presets import PresetStore
+from console.api_experiments import ExperimentJobs, experiments_router
+from console.api_run import run_router
 from console.runtime import EStopStatus, Runtime, Snapshot, ThetaFile, ThetaNotFoundError
+from console.telemetry import telemetry_router
 
 __all__ = ["create_app"]
 
@@ -179,7 +189,7 @@ class ControllerResponse(BaseModel):
     ticks: int = Field(description="control ticks since the mode was selected")
     step_time_us: float | None = Field(description="wall time of the last controller step, us")
     median_step_time_us: float | None = Field(description="median step time over the last second, us")
-    deadline_misses: int = Field(description="steps that took longer than the control period")
+    deadline_misses: int = Field(description="ticks whose command was written more than one period after due")
     skipped_ticks: int = Field(description="ticks skipped because a step ran past them")
     solver_failures: int = Field(description="QP solves that fell back to the previous plan")
     faults: int = Field(description="steps that raised or gave an unusable command (a safe command was written)")
@@ -363,13 +373,18 @@ _NOT_ADAPTIVE = {409: {"model": ErrorResponse, "description": "no adaptive contr
 _NO_FILE = {404: {"model": ErrorResponse, "description": "no saved theta file of that name"}}
 
 
-def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
+def create_app(
+    runtime: Runtime, viewer_url: str | None, *, token: str | None = None, presets: PresetStore | None = None
+) -> FastAPI:
     """The console's FastAPI app, serving ``runtime`` and pointing at ``viewer_url``.
 
     Args:
         runtime: the running plant (its loop thread is started and stopped by the caller).
         viewer_url: URL of the viser 3D view, reported by /api/health and
             embedded by the operator page; None when there is no viewer.
+        token: the operator token; when given, every state-changing request needs it
+            (401 without; :mod:`console.access`). None: no token (loopback only).
+        presets: where presets are saved (default ``recordings/presets``, :mod:`console.presets`).
     """
     app = FastAPI(
         title="softarm console",
@@ -391,6 +406,8 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
 
     app.state.runtime = runtime
     app.state.viewer_url = viewer_url
+    if token is not None:
+        install_operator_token(app, token)
 
     @app.exception_handler(RequestValidationError)
     async def _on_invalid(_request: Request, err: RequestValidationError) -> JSONResponse:
@@ -632,6 +649,14 @@ def create_app(runtime: Runtime, viewer_url: str | None) -> FastAPI:
         """Put the plant back at rest at t = 0 with its initial input."""
         runtime.reset()
         return state()
+
+    app.include_router(presets_router(runtime, presets if presets is not None else PresetStore()))
+    app.include_router(telemetry_router(runtime))  # WS /api/telemetry, GET /api/loop (console.telemetry)
+    app.state.rerun_viewer = RerunWebViewer()  # /api/recordings (console.api_recordings); serve stops it
+    app.include_router(recordings_router(runtime, app.state.rerun_viewer))
+    app.include_router(run_router(runtime))  # /api/run, /api/goal/demos (console.api_run)
+    app.state.experiments = ExperimentJobs(runtime.recordings_dir)  # serve stops its processes
+    app.include_router(experiments_router(app.state.experiments))  # /api/experiments (console.api_experiments)
 
     return app
 

@@ -4,9 +4,11 @@ Subcommands (each an ``add_<name>_parser`` function that registers its
 arguments and a handler)::
 
     softarm serve [--plant grub|king-louie|baxter] [--controller ct-mpc|open-loop|...]
-                  [--host 127.0.0.1] [--port 8000] [--viser-port 8080] [-v]
+                  [--host 127.0.0.1] [--token TOKEN] [--port 8000] [--viser-port 8080]
+                  [--recordings-dir DIR] [--no-record] [-v]
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
+    softarm bench --load [--duration 60] [--baseline-s 20] [--json FILE]
     softarm recordings list [DIR]          (default DIR: recordings/)
     softarm recordings show FILE [--json]
 
@@ -39,6 +41,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # the viewer and the servers compute (the default is 5 ms).
     sys.setswitchinterval(0.001)
 
+    from console.access import TOKEN_ENV, AccessError, check_serve_access
+
+    try:  # before anything starts: a console on the network without a token never comes up
+        token = check_serve_access(args.host, args.token or os.environ.get(TOKEN_ENV))
+    except AccessError as err:
+        print(f"softarm serve: {err}", file=sys.stderr, flush=True)
+        return 2
+
     from console.serve import PortInUseError, ServeUrls, serve
 
     def on_ready(urls: ServeUrls) -> None:
@@ -46,12 +56,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"  operator page: {urls.console_url}", flush=True)
         print(f"  3D view:       {urls.viser_url}", flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
+        print(f"  recordings:    {'off (--no-record)' if args.no_record else args.recordings_dir + '/'}", flush=True)
+        if token is not None:
+            print("  operator token required for every change (view-only without it)", flush=True)
         print("Press Ctrl-C to stop.", flush=True)
 
     try:
         serve(
             args.plant, controller=args.controller, host=args.host, port=args.port,
-            viser_port=args.viser_port, on_ready=on_ready,
+            viser_port=args.viser_port, on_ready=on_ready, token=token,
+            recordings_dir=args.recordings_dir, record=not args.no_record,
         )
     except PortInUseError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
@@ -84,7 +98,15 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         "--controller", choices=CONTROLLER_CHOICES, default="ct-mpc",
         help="control mode to start with; open-loop: the sliders set the inputs (default: %(default)s)",
     )
-    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s)")
+    p.add_argument(
+        "--host", default="127.0.0.1",
+        help="interface to listen on (default: %(default)s); any other needs --token",
+    )
+    p.add_argument(
+        "--token", default=None, metavar="TOKEN",
+        help="operator token (at least 16 characters; default: $SOFTARM_TOKEN): every change over HTTP "
+        "or in viser needs it, reading stays open; required when --host is not loopback",
+    )
     p.add_argument(
         "--port", type=int, default=8000, help="REST API and operator page port (default: %(default)s)"
     )
@@ -94,6 +116,11 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         default=8080,
         help="viser port; the next free one is taken if busy (default: %(default)s)",
     )
+    p.add_argument(
+        "--recordings-dir", metavar="DIR", default=os.environ.get("SOFTARM_RECORDINGS_DIR", "recordings"),
+        help="where each run's rerun recording goes (default: $SOFTARM_RECORDINGS_DIR or %(default)s)",
+    )
+    p.add_argument("--no-record", action="store_true", help="do not record the runs")
     p.set_defaults(handler=_cmd_serve)
 
 
@@ -160,10 +187,51 @@ def add_experiment_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_experiment)
 
 
+def _cmd_bench_load(args: argparse.Namespace) -> int:
+    """The control loop's deadlines with the console idle and under a browser's load."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from console.bench_load import LoadConfig, format_load_bench, run_load_bench
+
+    cfg = LoadConfig(duration_s=args.duration, baseline_s=args.baseline_s)
+    bars: list[tqdm] = []
+
+    def on_phase(name: str, length_s: float):
+        for bar in bars:
+            bar.close()
+        bar = tqdm(total=round(length_s, 1), desc=f"{name:>5}", unit="s", file=sys.stderr,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {postfix}")
+        bars.append(bar)
+
+        def progress(elapsed_s: float, loop: dict) -> None:
+            bar.update(round(elapsed_s, 1) - bar.n)
+            if loop:
+                bar.set_postfix_str(f"misses {loop.get('deadline_misses')} skipped {loop.get('skipped_ticks')}")
+
+        return progress
+
+    try:
+        doc = run_load_bench(cfg, json_path=Path(args.json) if args.json else None, on_phase=on_phase)
+    except (RuntimeError, ValueError) as err:
+        print(f"softarm bench --load: {err}", file=sys.stderr)
+        return 1
+    finally:
+        for bar in bars:
+            bar.close()
+    print(format_load_bench(doc))
+    if args.json:
+        print(f"\nwrote {args.json}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     """Controller step times and simulator speed, side by side in one run."""
     from pathlib import Path
 
+    if args.load:
+        return _cmd_bench_load(args)
     from console.bench import HEADER, format_bench, format_row, run_bench
 
     print(HEADER, flush=True)
@@ -192,6 +260,15 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--ticks", type=int, default=400, help="control ticks per configuration (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="Baxter with 1, 3 and 7 joints only")
+    p.add_argument(
+        "--load", action="store_true",
+        help="instead: run `softarm serve` (King Louie, CT-MPC) and measure its control deadlines idle and under "
+        "3 telemetry WebSocket clients, a viser client and 50 API requests/s (console.bench_load)",
+    )
+    p.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="--load: seconds under load (default: %(default)s)")
+    p.add_argument("--baseline-s", type=float, default=20.0, metavar="S",
+                   help="--load: seconds of the idle baseline, measured first (default: %(default)s)")
     p.set_defaults(handler=_cmd_bench)
 
 

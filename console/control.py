@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import dataclasses
 import logging
 import math
 import threading
@@ -58,13 +59,14 @@ from pydantic import ValidationError
 
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains, AdaptiveMPC
 from controllers.gains import ImpedanceMPCWeights, MPCWeights, PressureMPCWeights, default_weights
-from controllers.goals import SineTrajectory
+from controllers.goals import GoalEvent, SineTrajectory
 from controllers.inertia import EstimatingMPC
 from controllers.registry import make_controller
 from plant.impedance import ImpedanceArm
 from plant.interface import InputKind, Measurement, PlantInfo
 from plant.model import ArmModel
 
+from console.deadline import DeadlineStats, DeadlineTracker, summarize
 from console.goal import LiveGoal
 
 __all__ = [
@@ -119,6 +121,10 @@ offers :func:`control_modes` of them."""
 _FAULT_LOG_PERIOD_S = 5.0
 # Window of the achieved control rate and of the median step time, wall seconds.
 _RATE_WINDOW_S = 1.0
+# The deadline accounting's rolling percentiles are recomputed at most this often (wall s): every
+# snapshot (the viewer, the telemetry producer, each API request) asks for them, and each
+# computation sorts a few thousand values while holding the interpreter lock.
+_DEADLINE_REFRESH_S = 0.1
 
 
 class UnknownControllerError(ValueError):
@@ -496,13 +502,21 @@ class ControlStats:
         ticks: control ticks since the mode was selected.
         step_time_us: wall time of the last controller step (None before the first).
         median_step_time_us: median over the last second of ticks.
-        deadline_misses: steps that took longer than the control period.
+        deadline_misses: ticks whose command was written more than one control period after
+            the tick was due (:mod:`console.deadline`; a step longer than the period is one).
         skipped_ticks: ticks that did not run because the loop was more than a period late
             (a step that ran long, or a starved loop thread).
         solver_failures: the controller's ``failures`` (QP solves that fell back).
         faults: steps that raised or returned an unusable command.
         clamped_commands: commands that had to be clipped to the input limits.
         last_fault: what went wrong last, or None.
+        deadlines_met: the fraction of the ticks due since the statistics were reset whose
+            command was written within one period: (written - misses) / (written + skipped);
+            None before the first.
+        deadline: start and completion latencies, period jitter, the worst ticks
+            (:class:`console.deadline.DeadlineStats`; its rolling window's figures are
+            recomputed at most every 0.1 s, its counts, worst ticks and histograms are
+            current); None where no loop fills it in.
     """
 
     mode: str
@@ -518,6 +532,8 @@ class ControlStats:
     faults: int
     clamped_commands: int
     last_fault: str | None
+    deadlines_met: float | None = None
+    deadline: DeadlineStats | None = None
 
 
 @dataclass(frozen=True)
@@ -640,6 +656,7 @@ class ClosedLoop:
         self._estimate_kg_m2: float | None = None  # an inertia estimator's estimate after its last tick
         self._sync_reference = True  # tell the adaptive controller whether the goal is a sine
         self._goal = LiveGoal.hold(np.zeros(info.n_joints))
+        self._events_done_t_s = -math.inf  # the goal's payload events up to this sim time have been taken
         self._needs_reset = True
         self._estopped = False  # loop thread: the e-stop holds the plant; no tick runs (console.runtime)
         self._tick = 0
@@ -679,6 +696,10 @@ class ClosedLoop:
     def weights_class(self) -> type[MPCWeights]:
         """The weights schema of this plant."""
         return self._weights_cls
+
+    def default_weights(self) -> MPCWeights:
+        """The thesis's weights for this plant's nominal model (what a new loop starts with)."""
+        return default_weights(self._model)
 
     @property
     def goal(self) -> LiveGoal:
@@ -729,6 +750,24 @@ class ClosedLoop:
         """An inertia estimator's estimate after its last tick (None under other controllers)."""
         return self._estimate_kg_m2
 
+    # The run recorder's view (console.recorder.LoopFeed), read by the loop thread every row:
+    # plain attribute reads, no copies.
+
+    @property
+    def controller_now(self) -> Controller | None:
+        """The controller the loop steps now (None in open loop); loop thread only."""
+        return self._controller
+
+    def telemetry_now(self) -> tuple[Any, float | None]:
+        """The adaptive controller's telemetry of its last tick (or None) and an inertia
+        estimator's estimate (or None), as they are (no copies); loop thread only."""
+        return self._telemetry, self._estimate_kg_m2
+
+    def fault_counts(self) -> tuple[int, int, str | None]:
+        """(faults, solver failures, last fault) since the mode was selected."""
+        with self._lock:
+            return self._faults, self._solver_failures, self._last_fault
+
     def theta_now(self) -> np.ndarray | None:
         """The kept adaptive controller's parameters (theta, then the composite law's
         theta_pe, per link: ``AdaptiveMPC.parameter_layout``), flat; loop thread only
@@ -746,9 +785,25 @@ class ClosedLoop:
             counts = (self._ticks, self._deadline_misses, self._skipped_ticks, self._solver_failures,
                       self._faults, self._clamped)
             last_step_s, last_fault, mode = self._last_step_s, self._last_fault, self._active_mode
+            tracker = self._deadlines
+            written, missed = tracker.ticks, tracker.misses
+            cached = self._deadline_cache
+            fresh = cached is not None and cached[0] is tracker and now - cached[1] < _DEADLINE_REFRESH_S
+            if fresh:  # the counts, the worst ticks and the histograms are current all the same
+                worst, histograms = tracker.worst, tracker.histograms_copy()
+            else:
+                deadline_raw = tracker.copy()
+        if not fresh:
+            deadline = summarize(deadline_raw, now)
+            self._deadline_cache = (tracker, now, deadline)
+        else:
+            deadline = dataclasses.replace(  # type: ignore[index]
+                cached[2], ticks=written, misses=missed, worst=worst, histograms=histograms
+            )
         window = min(_RATE_WINDOW_S, now - since_s)
         recent = sum(1 for t in stamps if t > now - _RATE_WINDOW_S)
         ticks, misses, skipped, failures, faults, clamped = counts
+        due = written + skipped
         return ControlStats(
             mode=mode,
             rate_hz=self.spec.rate_hz,
@@ -763,6 +818,8 @@ class ClosedLoop:
             faults=faults,
             clamped_commands=clamped,
             last_fault=last_fault,
+            deadlines_met=(written - missed) / due if due else None,
+            deadline=deadline,
         )
 
     # ------------------------------------------------------------------ requests (any thread)
@@ -976,6 +1033,7 @@ class ClosedLoop:
         if pending_goal is not None:
             # under the e-stop goals stay stopped: a goal that slipped in is held where it is
             self._goal = pending_goal.stopped(t_s) if self._estopped else pending_goal
+            self._events_done_t_s = self._goal.t_start_s - 1e-9  # an event at script time 0 is due
             self._sync_reference = True
         if self._sync_reference:
             self._sync_reference = False
@@ -991,6 +1049,13 @@ class ClosedLoop:
             except Exception as err:  # noqa: BLE001 - a controller must never kill the loop
                 self._record_fault(f"reset failed: {type(err).__name__}: {err}", err)
             self._tick = math.ceil(t_s / self.spec.period_s - 1e-9)
+
+    def take_goal_events(self, t_s: float) -> list[GoalEvent]:
+        """The goal script's payload events (grasp, release) due since the last call, up to sim
+        time ``t_s``, with their sim times (loop thread; the runtime carries them out)."""
+        events = self._goal.events_between(self._events_done_t_s, t_s)
+        self._events_done_t_s = max(self._events_done_t_s, t_s)
+        return events
 
     def steps_to_tick(self, step_index: int, dt_s: float) -> int | None:
         """Physics steps from ``step_index`` to the next control tick (None in open loop).
@@ -1029,18 +1094,25 @@ class ClosedLoop:
         """Sim time of the next control tick."""
         return self._tick * self.spec.period_s
 
-    def run_tick(self, m: Measurement, t_tick_s: float, u_held: np.ndarray) -> np.ndarray:
+    def run_tick(
+        self, m: Measurement, t_tick_s: float, u_held: np.ndarray, *, due_wall_s: float | None = None
+    ) -> np.ndarray:
         """Step the controller on measurement ``m`` towards the goal at ``t_tick_s``.
 
         Returns the command to write, always finite and within ``info.u_min ..
         info.u_max``. On a fault (see the module docstring) that is the safe command.
+        ``due_wall_s``: the wall time (this loop's clock) at which the tick was due; the
+        start latency counts from it (default: the step's start). Call :meth:`tick_done`
+        once the command is written, for the deadline accounting.
         """
         controller = self._controller
         assert controller is not None, "run_tick in open loop"
         q_goal = self._goal.q_goal(t_tick_s)
+        self.last_q_goal = q_goal  # what this tick tracks (the run recorder records it; loop thread)
         fault: str | None = None
         error: BaseException | None = None
         t0 = self._clock()
+        due_s = t0 if due_wall_s is None else float(due_wall_s)
         try:
             out = controller.step(m.x, q_goal)
             u = np.array(out.u, dtype=float).reshape(-1)
@@ -1074,12 +1146,32 @@ class ClosedLoop:
             self._last_step_s = step_s
             self._step_times_s.append(step_s)
             self._tick_wall_s.append(now)
-            self._deadline_misses += int(step_s > self.spec.period_s)
             self._clamped += int(was_clipped)
             self._solver_failures = failures
+            self._tick_pending = (due_s, t0, step_s, float(t_tick_s), self._active_mode)
         if fault is not None:
             self._record_fault(fault, error)
         return clipped
+
+    def tick_done(self, written_wall_s: float | None = None) -> bool:
+        """The command of the last :meth:`run_tick` reached the plant at ``written_wall_s``
+        (default: now, this loop's clock): account its deadline (:mod:`console.deadline`).
+        Returns whether it was a deadline miss (False without a pending tick)."""
+        done_s = self._clock() if written_wall_s is None else float(written_wall_s)
+        with self._lock:
+            pending, self._tick_pending = self._tick_pending, None
+            if pending is None:
+                return False
+            due_s, start_s, step_s, t_s, mode = pending
+            missed = self._deadlines.record(due_s, start_s, step_s, done_s, t_s, mode)
+            self._deadline_misses += missed
+        return missed
+
+    def reset_stats(self) -> None:
+        """Start the tick statistics over now (counts, rates, deadline accounting), e.g. at the
+        start of a measurement; any thread."""
+        with self._lock:
+            self._reset_stats()
 
     def schedule_next(self, step_index: int, dt_s: float) -> None:
         """After a tick at physics step ``step_index``: schedule the next one.
@@ -1140,6 +1232,9 @@ class ClosedLoop:
         self._step_times_s: collections.deque[float] = collections.deque(maxlen=window)
         self._tick_wall_s: collections.deque[float] = collections.deque(maxlen=2 * window)
         self._deadline_misses = 0
+        self._deadlines = DeadlineTracker(self.spec.period_s)
+        self._deadline_cache: tuple[DeadlineTracker, float, DeadlineStats] | None = None
+        self._tick_pending: tuple[float, float, float, float, str] | None = None
         self._skipped_ticks = 0
         self._solver_failures = 0
         self._faults = 0

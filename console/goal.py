@@ -21,13 +21,16 @@ the goal the script had reached. Pure and immutable: the control loop swaps one
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
+from importlib import resources
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
-from controllers.goals import GoalScript, SineTrajectory, StepSequence, parse_goal_script
+from controllers.goals import GoalEvent, GoalScript, SineTrajectory, StepSequence, parse_goal_script
+from plant import LB_KG
 from plant.interface import PlantInfo
 
 __all__ = [
@@ -38,6 +41,9 @@ __all__ = [
     "build_sine",
     "parse_goal_text",
     "check_goal_limits",
+    "demo_scripts",
+    "DemoScript",
+    "append_pose",
 ]
 
 GoalKind = Literal["steps", "sine", "text", "hold"]
@@ -155,6 +161,69 @@ def parse_goal_text(text: str, info: PlantInfo) -> GoalScript:
     return script
 
 
+@dataclass(frozen=True)
+class DemoScript:
+    """A goal script shipped with softarm: its name, text and the controller it is meant for
+    (the file's ``# controller: NAME`` line; the console switches to it for the demo)."""
+
+    name: str
+    text: str
+    controller: str | None
+
+
+_DEMO_CONTROLLER_RE = re.compile(r"^#\s*controller:\s*([a-z0-9-]+)\s*$", re.MULTILINE)
+
+
+def demo_scripts(plant: str) -> dict[str, DemoScript]:
+    """The goal scripts shipped for ``plant`` (``console/demos/<plant>-<name>.txt``), by name;
+    King Louie and the Grub have a "pick-and-place" cycle."""
+    folder = resources.files("console") / "demos"
+    prefix = f"{plant}-"
+    demos = {}
+    for entry in sorted(folder.iterdir(), key=lambda e: e.name):
+        if entry.name.startswith(prefix) and entry.name.endswith(".txt"):
+            name = entry.name[len(prefix) : -len(".txt")]
+            text = entry.read_text(encoding="utf-8")
+            match = _DEMO_CONTROLLER_RE.search(text)
+            demos[name] = DemoScript(name, text, match[1] if match else None)
+    return demos
+
+
+_STEP_TIME_RE = re.compile(r"^\s*step\s+t\s*=\s*([0-9.eE+-]+)\s*s?\b", re.IGNORECASE | re.MULTILINE)
+_END_LINE_RE = re.compile(r"^\s*end\s+t\s*=\s*([0-9.eE+-]+)\s*s?\b.*$\n?", re.IGNORECASE | re.MULTILINE)
+
+
+def append_pose(text: str, q_rad: Sequence[float] | np.ndarray, hold_s: float) -> str:
+    """``text`` (a step script, possibly empty) with one more pose: ``step`` to ``q_rad`` (every
+    joint, in deg) where the script ended, held ``hold_s``; the ``end`` line moves after it.
+
+    This is the console's "add this pose": capture the arm where it stands as the next pose of a
+    pick-and-place script. The script's other lines (grasp, release, comments) are kept.
+
+    Raises:
+        ValueError: ``hold_s`` not a positive number, or ``q_rad`` not finite.
+    """
+    hold = float(hold_s)
+    if not (math.isfinite(hold) and hold > 0.0):
+        raise ValueError(f"hold_s must be a positive number of seconds, got {hold_s!r}")
+    q_deg = np.rad2deg(np.asarray(q_rad, dtype=float))
+    if q_deg.ndim != 1 or not np.all(np.isfinite(q_deg)):
+        raise ValueError("the pose must be finite joint angles")
+    end = _END_LINE_RE.search(text)
+    steps = [float(t) for t in _STEP_TIME_RE.findall(text)]
+    if end is not None:
+        t_new = float(end[1])
+        text = text[: end.start()] + text[end.end():]
+    else:
+        t_new = steps[-1] + hold if steps else 0.0
+    if steps and t_new <= steps[-1]:
+        t_new = steps[-1] + hold
+    body = text.rstrip("\n")
+    angles = ",".join(f"{v:.1f}" for v in q_deg)
+    lines = ([body] if body else []) + [f"step t={t_new:g}s q={angles} deg", f"end t={t_new + hold:g}s"]
+    return "\n".join(lines) + "\n"
+
+
 def _goal_extremes(script: GoalScript) -> tuple[np.ndarray, np.ndarray]:
     """Smallest and largest goal per joint over the script, rad."""
     if isinstance(script, StepSequence):
@@ -170,9 +239,17 @@ def _goal_extremes(script: GoalScript) -> tuple[np.ndarray, np.ndarray]:
 
 
 def check_goal_limits(script: GoalScript, info: PlantInfo) -> None:
-    """Raise ValueError naming the joint when the script asks for an angle outside its limits."""
+    """Raise ValueError naming the joint when the script asks for an angle outside its limits,
+    or naming the event when it grasps more than the plant can carry."""
     if script.n_joints != info.n_joints:
         raise ValueError(f"the goal has {script.n_joints} joints; {info.name} has {info.n_joints}")
+    for event in script.events:
+        if event.payload_kg > info.max_payload_kg + 1e-9:
+            raise ValueError(
+                f"the grasp at t={event.t_s:g} s takes {event.payload_kg:.3f} kg "
+                f"({event.payload_kg / LB_KG:.2f} lb), more than {info.name}'s maximum payload of "
+                f"{info.max_payload_kg:.3f} kg ({info.max_payload_kg / LB_KG:.2f} lb)"
+            )
     lo, hi = _goal_extremes(script)
     for j, name in enumerate(info.joint_names):
         q_min, q_max = float(info.q_min_rad[j]), float(info.q_max_rad[j])
@@ -236,6 +313,30 @@ class LiveGoal:
         if self.script is None:
             return self.hold_rad
         return self.script(self.script_time_s(t_s))
+
+    def events_between(self, t0_s: float, t1_s: float) -> list[GoalEvent]:
+        """The script's payload events due in the sim-time interval ``(t0_s, t1_s]``, in order.
+
+        A repeating script fires its events again in every cycle (the event at
+        script time 0 of cycle k at ``t_start_s + k * duration_s``); a one-shot
+        script fires each once. The returned events carry their sim times.
+        """
+        if self.script is None or not self.script.events or t1_s <= t0_s:
+            return []
+        duration = self.script.duration_s
+        start = self.t_start_s
+        if self.repeat and duration > 0.0:
+            first = max(0, math.floor((t0_s - start) / duration))
+            last = max(0, math.floor((t1_s - start) / duration))
+        else:
+            first = last = 0
+        due = []
+        for cycle in range(first, last + 1):
+            for event in self.script.events:
+                t = start + cycle * duration + event.t_s
+                if t0_s < t <= t1_s:
+                    due.append(event._replace(t_s=t))
+        return due
 
     def stopped(self, t_s: float) -> LiveGoal:
         """Stop the script at sim time ``t_s``: hold the goal it had reached."""

@@ -14,7 +14,10 @@ also runs the controller at its control rate (300 Hz for the pneumatic arms,
 goal at the tick's time and steps the controller. The step takes wall time, and
 the plant does not wait for it: before the new command is written, physics
 catches up to the wall clock with the command still held, as the real valves
-would. A step longer than the control period is a deadline miss. A tick whose
+would. A tick whose command is written more than one control period after the
+tick was due (the wall time of its physics step) is a deadline miss; start and
+completion latencies, period jitter and the worst ticks are kept too
+(:mod:`console.deadline`, in ``ControlStats.deadline``). A tick whose
 time has passed runs at once on the current measurement; when the loop is more
 than a period late the overdue ticks but the latest are skipped (and counted).
 Either way the physics stays in real time.
@@ -34,6 +37,17 @@ gains) are still taken but reach the plant only after :meth:`Runtime.clear_estop
 when the controller is reset to the input the plant holds and its mode resumes (the
 goal stays stopped). Open-loop commands and new goals are refused meanwhile
 (:class:`~console.control.EStopEngagedError`); a plant reset or switch keeps it engaged.
+
+Pause: :meth:`Runtime.pause` freezes the simulation (physics, controller ticks and the
+goal script all stand still in sim time; the plant holds its input) until
+:meth:`Runtime.resume`, which ties sim time to the wall clock again. Requests (gains,
+goals, e-stop) are still taken while paused; engaging the e-stop resumes, so the vent
+happens in the physics and not only in the command.
+
+Pick-and-place: the goal script's payload events (``grasp``/``release`` lines of
+:mod:`controllers.goals`) are carried out by the loop thread at their sim times (it
+attaches or detaches the payload on the simulated arm), in every cycle of a repeating
+script; the last ones are in :attr:`Snapshot.last_goal_event`.
 
 Threads: the loop thread is the only one that steps the simulator and the
 controller. Every other thread (FastAPI handlers, viser callbacks, the viewer)
@@ -58,9 +72,9 @@ from typing import Any
 
 import numpy as np
 
-from controllers.adaptive import AdaptiveGains
+from controllers.adaptive import AdaptiveGains, default_adaptive_gains
 from controllers.gains import MPCWeights
-from controllers.goals import GoalScript
+from controllers.goals import GoalEvent, GoalScript
 from controllers.theta import ThetaFileError, read_theta_file, save_theta
 from plant import LB_KG, PLANT_NAMES, load_model
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo
@@ -68,6 +82,7 @@ from plant.model import ArmModel, validate_payload
 from plant.simulator import SimulatedPlant
 
 from console.control import (
+    ADAPTIVE_MODES,
     DEFAULT_MODE,
     OPEN_LOOP,
     AdaptiveStatus,
@@ -85,6 +100,8 @@ from console.control import (
     validate_mode,
 )
 from console.goal import GoalKind, LiveGoal
+from console.recorder import DEFAULT_RECORDINGS_DIR, LoopFeed, RunRecorder
+from console.safe_names import safe_path, safe_stem
 
 __all__ = [
     "EStopStatus",
@@ -113,6 +130,8 @@ ModelFactory = Callable[[str], ArmModel]
 _LIMIT_TOLERANCE = 1e-9
 # Shortest pause between two ticks, seconds (see Runtime._run).
 _MIN_IDLE_S = 2e-4
+# The loop wakes this long after a physics step is due, so that the step surely counts as due.
+_WAKE_MARGIN_S = 2e-5
 # theta history for plots: sample period (sim time) and length.
 _THETA_PERIOD_S = 0.1
 _THETA_HISTORY_S = 60.0
@@ -190,6 +209,9 @@ class Snapshot:
             unless an adaptive controller runs.
         inertia_kg_m2: an inertia estimator's estimate (the Grub's ls-mpc, rls-mpc,
             mhe-mpc); None otherwise.
+        estop: whether the emergency stop is engaged.
+        paused: whether the simulation is paused (:meth:`Runtime.pause`).
+        last_goal_event: the goal script's last payload event carried out (sim time), or None.
     """
 
     plant: str
@@ -205,6 +227,8 @@ class Snapshot:
     adaptive: AdaptiveStatus | None = None
     inertia_kg_m2: float | None = None
     estop: bool = False
+    paused: bool = False
+    last_goal_event: GoalEvent | None = None
 
 
 @dataclass(frozen=True)
@@ -219,6 +243,9 @@ class History:
             us (0 in open loop), shape (m,).
         q_ref_rad: the adaptive reference model's q_ref (Eq 4.9), shape (m, n_joints);
             q_goal where no reference model runs (the MPC then tracks q_goal itself).
+        pressure_kpa: measured chamber pressures ``[p+, p-]`` in the order of the
+            inputs, kPa, shape (m, n_inputs); shape (m, 0) on Baxter.
+        u: the input the plant held, in its unit (kPa, or rad of q_des), shape (m, n_inputs).
     """
 
     t_s: np.ndarray
@@ -226,6 +253,8 @@ class History:
     q_goal_rad: np.ndarray
     step_time_us: np.ndarray
     q_ref_rad: np.ndarray
+    pressure_kpa: np.ndarray
+    u: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -355,6 +384,11 @@ class Runtime:
             :meth:`console.control.ClosedLoop.warm_up`).
         theta_dir: where theta files are saved and loaded (default
             ``recordings/theta`` of the working directory).
+        recordings_dir: where live rerun recordings go (default ``recordings/`` of the
+            working directory; :mod:`console.recorder`).
+        record: write every run (plant and controller mode; a plant switch, a controller
+            switch or a reset starts a new one) to ``recordings_dir`` while the loop runs.
+            Off by default for library use; ``softarm serve`` turns it on.
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`.
     """
@@ -374,6 +408,8 @@ class Runtime:
         controller_factory: ControllerFactory | None = None,
         warm_up: bool = True,
         theta_dir: Path | str | None = None,
+        recordings_dir: Path | str | None = None,
+        record: bool = False,
     ) -> None:
         if tick_s <= 0.0 or not math.isfinite(tick_s):
             raise ValueError(f"tick_s must be a positive number of seconds, got {tick_s}")
@@ -384,6 +420,9 @@ class Runtime:
         validate_mode(controller, plant)
         self._factory = plant_factory or _default_factory(seed)
         self._theta_dir = Path(theta_dir) if theta_dir is not None else DEFAULT_THETA_DIR
+        self._recordings_dir = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
+        # the run recorder: the loop thread hands it a row per tick (console.recorder); None: not recording
+        self._feed = LoopFeed(RunRecorder(self._recordings_dir), extra_meta={"seed": seed}) if record else None
         self._model_factory = model_factory or load_model
         self._controller_factory = controller_factory or build_controller
         self._tick_s = float(tick_s)
@@ -421,6 +460,8 @@ class Runtime:
         self._estop_since_t_s: float | None = None
         self._estop_reason: str | None = None
         self._estop_u: np.ndarray | None = None  # the safe command written every iteration (loop thread)
+        self._paused = False  # written under the sim lock, read by the loop under it
+        self._last_goal_event: GoalEvent | None = None  # published under the pub lock
 
         with self._pub_lock:
             self._reset_published_locked()
@@ -437,6 +478,8 @@ class Runtime:
         self._stop_event.clear()
         with self._sim_lock:
             self._reanchor()
+        if self._feed is not None:
+            self._feed.start()  # the writer thread; the loop's first row starts a run
         self._thread = threading.Thread(target=self._run, name="softarm-runtime", daemon=True)
         self._thread.start()
         logger.info(
@@ -453,6 +496,8 @@ class Runtime:
                 logger.warning("runtime thread did not stop within %.1f s", timeout_s)
             else:
                 logger.info("runtime stopped")
+        if self._feed is not None:
+            self._feed.close()  # the run ends: its file is finished
 
     @property
     def running(self) -> bool:
@@ -502,6 +547,11 @@ class Runtime:
     def snapshot(self) -> Snapshot:
         """The latest measurement, command, goal, payload and loop and controller statistics."""
         with self._pub_lock:
+            loop = self._published_loop
+        control = loop.stats()  # percentiles: computed outside the pub lock, which the loop takes every step
+        with self._pub_lock:
+            if self._published_loop is not loop:  # swapped meanwhile (a plant switch or reset)
+                control = self._published_loop.stats()
             info = self._info
             return Snapshot(
                 plant=info.name,
@@ -519,17 +569,25 @@ class Runtime:
                     running=self.running,
                 ),
                 q_goal_rad=self._q_goal_rad.copy(),
-                control=self._published_loop.stats(),
+                control=control,
                 adaptive=self._published_loop.adaptive_status(),
                 inertia_kg_m2=self._published_loop.inertia_estimate_kg_m2(),
                 estop=self._estop_engaged,
+                paused=self._paused,
+                last_goal_event=self._last_goal_event,
             )
 
+    def reset_control_stats(self) -> None:
+        """Start the controller's tick statistics over now (ticks, misses, skipped ticks, the
+        deadline accounting and its worst ticks), e.g. at the start of a measurement."""
+        self._loop.reset_stats()
+
     def history(self) -> History:
-        """Joint angles, goals, q_ref and step times over the last ``history_s`` of sim time, oldest first."""
+        """Joint angles, goals, q_ref, step times, pressures and inputs over the last ``history_s``
+        of sim time, oldest first."""
         with self._pub_lock:
             t_s, cols = self._history.ordered()
-        return History(t_s, cols["q"], cols["q_goal"], cols["step_us"][:, 0], cols["q_ref"])
+        return History(t_s, cols["q"], cols["q_goal"], cols["step_us"][:, 0], cols["q_ref"], cols["p"], cols["u"])
 
     def theta_history(self) -> ThetaHistory:
         """The adaptive controller's theta over the last minute of sim time, oldest first."""
@@ -566,6 +624,21 @@ class Runtime:
         """The gains of the current plant's weights schema, with their slider ranges."""
         return gain_fields(self._loop.weights_class)
 
+    def default_weights(self) -> MPCWeights:
+        """The controller's default weights on the current plant (a plant switch starts with them)."""
+        return self._loop.default_weights()
+
+    def default_adaptive_gains(self) -> AdaptiveGains:
+        """The adaptive controller's default gains on the current plant, for its regressor and the
+        adaptive law asked for last (mrac-mpc's when no adaptive law runs).
+
+        Raises:
+            AdaptiveInactiveError: the plant has no adaptive controller (a test's controller factory).
+        """
+        controller = self._loop.adaptive_controller()
+        law = next((m for m in (self.law, self.controller) if m in ADAPTIVE_MODES), ADAPTIVE_MODES[0])
+        return default_adaptive_gains(controller.regressor.layout, self.info.name, law)
+
     @property
     def goal(self) -> LiveGoal:
         """The goal asked for last (a running script or a held goal)."""
@@ -575,6 +648,39 @@ class Runtime:
         """Sim time of the latest measurement, s."""
         with self._pub_lock:
             return float(self._latest.t_s)
+
+    # ------------------------------------------------------------------ run control
+
+    @property
+    def paused(self) -> bool:
+        """Whether the simulation is paused."""
+        return self._paused
+
+    def pause(self) -> bool:
+        """Freeze the simulation from the loop's next iteration on: sim time, physics, controller
+        ticks and the goal script stand still; the plant holds its input. Returns ``True``.
+
+        Raises:
+            EStopEngagedError: the emergency stop is engaged (its vent must run in the physics).
+        """
+        with self._switch_lock:
+            blocked = self._estop_blocks()
+            if blocked is not None:
+                raise EStopEngagedError(f"pause refused: {blocked}")
+            with self._sim_lock:
+                self._paused = True
+        logger.info("simulation of %s paused at t = %.3f s", self.plant, self.sim_time_s())
+        return True
+
+    def resume(self) -> bool:
+        """Run the simulation again from where it stood (sim time is tied to the wall clock from
+        now on). Returns ``False`` (not paused); resuming a running simulation changes nothing."""
+        with self._sim_lock:
+            if self._paused:
+                self._paused = False
+                self._reanchor()
+                logger.info("simulation of %s resumed", self._sim.info.name)
+        return False
 
     # ------------------------------------------------------------------ emergency stop
 
@@ -634,6 +740,9 @@ class Runtime:
         for engage, reason, future in requests:
             try:
                 if engage and not self._estop_engaged:
+                    if self._paused:  # the vent must happen in the physics, not only in the command
+                        self._paused = False
+                        self._reanchor()
                     with self._pub_lock:
                         self._estop_engaged = True
                         self._estop_since_t_s = float(self._latest.t_s)
@@ -878,6 +987,16 @@ class Runtime:
         logger.info("theta reset on %s", self.plant)
 
     @property
+    def recordings_dir(self) -> Path:
+        """Where live recordings go (and where the recordings API looks)."""
+        return self._recordings_dir
+
+    @property
+    def recorder(self) -> RunRecorder | None:
+        """The live run recorder (None when this runtime does not record)."""
+        return self._feed.recorder if self._feed is not None else None
+
+    @property
     def theta_dir(self) -> Path:
         """Where theta files are saved."""
         return self._theta_dir
@@ -913,7 +1032,7 @@ class Runtime:
             while (self._theta_dir / f"{stem}.json").exists():
                 k += 1
                 stem = f"{base}-{k}"
-        path = self._theta_dir / f"{stem}.json"
+        path = safe_path(self._theta_dir, stem, suffix=".json", what="theta file")  # no link out of the folder
         with self._switch_lock:
             loop = self._loop
             controller = loop.adaptive_controller()
@@ -933,7 +1052,7 @@ class Runtime:
                 plant, other joints or another regressor; the controller is then untouched.
         """
         stem = self._theta_stem(name)
-        path = self._theta_dir / f"{stem}.json"
+        path = safe_path(self._theta_dir, stem, suffix=".json", what="theta file")  # no link out of the folder
         if not path.is_file():
             known = ", ".join(f.name for f in self.theta_files()) or "none"
             raise ThetaNotFoundError(f"no saved theta file {stem!r}; saved: {known}")
@@ -956,16 +1075,9 @@ class Runtime:
 
     @staticmethod
     def _theta_stem(name: str) -> str:
-        """``name`` without ``.json``, if it is a plain file name; else ValueError."""
-        text = str(name).strip()
-        if text.endswith(".json"):
-            text = text[: -len(".json")]
-        if not _THETA_NAME.match(text) or ".." in text:
-            raise ValueError(
-                f"theta file name {name!r}: use letters, digits, '.', '_' and '-' only (at most 80, "
-                "no path, no leading dot)"
-            )
-        return text
+        """``name`` without ``.json``, if it is a plain file name (:func:`console.safe_names.safe_stem`);
+        else UnsafeNameError (a ValueError)."""
+        return safe_stem(name, suffix=".json", what="theta file")
 
     def _in_loop(self, fn: Callable[[], Any]) -> Any:
         """Run ``fn`` in the loop thread between two ticks and return its result (switch lock held,
@@ -1048,9 +1160,13 @@ class Runtime:
         self._u = self._sim.u
         self._payload_kg = float(self._sim.payload_kg)
         self._published_loop = self._loop
+        self._last_goal_event = None
         self._q_goal_rad = self._loop.q_goal(self._latest.t_s).copy()
-        n = self._sim.info.n_joints
-        self._history = _Ring(self._history_capacity, {"q": n, "q_goal": n, "q_ref": n, "step_us": 1})
+        n, n_p = self._sim.info.n_joints, self._latest.p_plus_kpa.size * 2
+        self._history = _Ring(
+            self._history_capacity,
+            {"q": n, "q_goal": n, "q_ref": n, "step_us": 1, "p": n_p, "u": self._sim.info.n_inputs},
+        )
         self._theta_history: _Ring | None = None  # sized at the first theta
         self._next_history_t_s = self._latest.t_s
         self._next_theta_t_s = self._latest.t_s
@@ -1066,7 +1182,10 @@ class Runtime:
     ) -> None:
         """Append a sample when one is due (pub lock held)."""
         if m.t_s + 1e-12 >= self._next_history_t_s:
-            self._history.append(m.t_s, q=m.q_rad, q_goal=q_goal_rad, q_ref=q_ref_rad, step_us=step_time_us)
+            self._history.append(
+                m.t_s, q=m.q_rad, q_goal=q_goal_rad, q_ref=q_ref_rad, step_us=step_time_us,
+                p=np.concatenate([m.p_plus_kpa, m.p_minus_kpa]), u=self._u,
+            )
             self._next_history_t_s = m.t_s + self._history_period_s
 
     def _record_theta(self, t_s: float, theta: np.ndarray) -> None:
@@ -1133,11 +1252,10 @@ class Runtime:
         return int(round(sim.t_s / sim.dt_s))
 
     def _run(self) -> None:
-        next_tick_s = time.perf_counter()
         self._rate_samples.clear()
         while not self._stop_event.is_set():
             now_s = time.perf_counter()
-            job: tuple[SimulatedPlant, ClosedLoop, Measurement, float, np.ndarray] | None = None
+            job: tuple[SimulatedPlant, ClosedLoop, Measurement, float, np.ndarray, float] | None = None
             with self._sim_lock:
                 sim, loop = self._sim, self._loop
                 dt_s = sim.dt_s
@@ -1146,33 +1264,72 @@ class Runtime:
                 loop.apply_requests(sim.t_s, sim.u)
                 if self._estop_engaged:
                     self._write_safe_command(sim)  # every iteration: nothing else writes meanwhile
-                due = self._due_steps(now_s, dt_s)
-                to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
+                if self._paused:
+                    self._reanchor()  # sim time stands still: the wall time passing is not owed
+                    due, to_tick = 0, None
+                else:
+                    due = self._due_steps(now_s, dt_s)
+                    to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
                 tick_now = to_tick is not None and to_tick <= due
                 n = min(due, max(to_tick, 0)) if to_tick is not None else due
                 self._step_physics(sim, n)
+                if n > 0:
+                    events = loop.take_goal_events(sim.t_s)
+                    if events:
+                        self._carry_out_goal_events(sim, events)
                 if n > 0 or tick_now:
                     m = sim.read()
                     self._publish(m, loop)
-                    if tick_now:
-                        job = (sim, loop, m, loop.tick_time_s, sim.u)
+                    if to_tick is None and self._feed is not None and self._feed.due(m.t_s):
+                        # no control ticks (open loop, e-stop, paused mode switch): record at the control rate
+                        self._feed.row(loop, m, m.t_s, sim.u, None, None, self._payload_kg, self._estop_engaged,
+                                       self._estop_reason)
+                    if tick_now:  # due when its physics step was (to_tick - n < 0: already overdue)
+                        due_wall_s = self._anchor_wall_s + (self._steps_since_anchor + to_tick - n) * dt_s
+                        job = (sim, loop, m, loop.tick_time_s, sim.u, due_wall_s)
             if job is not None:
                 self._control_tick(*job)
             self._update_rate(now_s)
 
-            next_tick_s += self._tick_s
-            slack_s = next_tick_s - time.perf_counter()
-            if slack_s < 0.0:
-                next_tick_s = time.perf_counter()  # late: no burst of back-to-back ticks
-            # Always idle a little, even when late: Python's locks are not fair, and
-            # a loop that re-took the simulator lock at once would starve callers.
+            # Wake on the physics grid, when the step tick_s after the one just taken comes due: a
+            # control tick then starts as its step comes due, not up to tick_s later (unaligned
+            # wake-ups added 0..tick_s, 0.5 ms on average, to every tick's latency). The anchor is
+            # read without the lock (only a reset moves it; a stale read costs one early wake-up).
+            wake_s = self._anchor_wall_s + (self._steps_since_anchor + self._wake_steps(dt_s)) * dt_s
+            slack_s = min(wake_s + _WAKE_MARGIN_S - time.perf_counter(), 2.0 * self._tick_s)
+            # Late (slack < 0): no burst of back-to-back iterations. Always idle a little, even
+            # when late: Python's locks are not fair, and a loop that re-took the simulator lock
+            # at once would starve callers.
             self._stop_event.wait(max(slack_s, _MIN_IDLE_S))
 
+    def _wake_steps(self, dt_s: float) -> int:
+        """Physics steps between two wake-ups of the loop thread (tick_s in steps, at least one)."""
+        return max(1, int(round(self._tick_s / dt_s)))
+
+    def _carry_out_goal_events(self, sim: SimulatedPlant, events: list[GoalEvent]) -> None:
+        """Attach or detach the payload as the goal script's events say (loop thread, sim lock
+        held); an event the plant refuses is logged and skipped, never raised."""
+        for event in events:
+            kg = event.payload_kg if event.kind == "grasp" else 0.0
+            try:
+                sim.set_payload(validate_payload_kg(kg, sim.info))
+            except ValueError as err:
+                logger.error("goal script %s at t = %.3f s refused: %s", event.kind, event.t_s, err)
+                continue
+            with self._pub_lock:
+                self._payload_kg = float(sim.payload_kg)
+                self._last_goal_event = event
+            logger.info("goal script: %s at t = %.3f s (payload %.3f kg)", event.kind, event.t_s, kg)
+
     def _control_tick(
-        self, sim: SimulatedPlant, loop: ClosedLoop, m: Measurement, t_tick_s: float, u_held: np.ndarray
+        self, sim: SimulatedPlant, loop: ClosedLoop, m: Measurement, t_tick_s: float, u_held: np.ndarray,
+        due_wall_s: float | None = None,
     ) -> None:
-        """One control tick: step the controller (no lock held), then write its command."""
-        u = loop.run_tick(m, t_tick_s, u_held)  # never raises; finite and within the limits
+        """One control tick: step the controller (no lock held), then write its command
+        (``due_wall_s``: when the tick was due, for the deadline accounting)."""
+        t0_s = time.perf_counter()
+        u = loop.run_tick(m, t_tick_s, u_held, due_wall_s=due_wall_s)  # never raises; finite, within limits
+        step_s = time.perf_counter() - t0_s
         with self._sim_lock:
             if self._sim is not sim or self._loop is not loop:
                 return  # switched or reset during the step: the command is for a plant that is gone
@@ -1180,9 +1337,14 @@ class Runtime:
             due = self._due_steps(time.perf_counter(), sim.dt_s)
             self._step_physics(sim, due)
             status = sim.write(Command(u))
+            loop.tick_done(time.perf_counter())
             loop.schedule_next(self._step_index(sim), sim.dt_s)
             with self._pub_lock:
                 self._u = np.asarray(status.applied, dtype=float).copy()
                 self._write_faults = status.faults
+            if self._feed is not None:  # one row: the tick's measurement, goal, command and timing
+                since_s = due_wall_s if due_wall_s is not None else t0_s
+                self._feed.row(loop, m, t_tick_s, status.applied, step_s, time.perf_counter() - since_s,
+                               self._payload_kg, self._estop_engaged, self._estop_reason)
             if due > 0:
                 self._publish(sim.read(), loop)

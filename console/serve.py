@@ -10,6 +10,7 @@ is the only one that can receive signals.
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import socket
@@ -21,8 +22,10 @@ from types import FrameType
 
 import uvicorn
 
+from console.access import check_serve_access
 from console.app import create_app
 from console.control import DEFAULT_MODE
+from console.presets import PresetStore
 from console.runtime import Runtime
 from console.viewer import Viewer
 
@@ -53,7 +56,10 @@ def bind_socket(host: str, port: int) -> socket.socket:
         PortInUseError: the port is taken, with a message saying what to do.
     """
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # proto IPPROTO_TCP, not the default 0: accepted connections inherit it, and asyncio sets
+    # TCP_NODELAY only on sockets that say TCP. Without it Nagle held every keep-alive response's
+    # body for the client's delayed ACK: each API request after a connection's first took ~44 ms.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
@@ -83,6 +89,9 @@ def serve(
     viser_port: int = 8080,
     on_ready: Callable[[ServeUrls], None] | None = None,
     stop_event: threading.Event | None = None,
+    token: str | None = None,
+    recordings_dir: str | None = None,
+    record: bool = True,
 ) -> None:
     """Run the console until SIGINT/SIGTERM (or ``stop_event``), then stop cleanly.
 
@@ -95,17 +104,25 @@ def serve(
         viser_port: first port viser tries (it moves up to the next free one).
         on_ready: called with the URLs once both servers accept connections.
         stop_event: set it to stop (besides the signals); for embedding.
+        token: the operator token that state-changing requests (REST API) and viser
+            clients must give (:mod:`console.access`); required unless ``host`` is loopback.
+        recordings_dir: where each run's rerun recording goes (default ``recordings/``).
+        record: record every run (:mod:`console.recorder`); False: nothing is written.
 
     Raises:
         PortInUseError: ``port`` is taken.
+        AccessError (a ValueError): a non-loopback ``host`` without a token, or a short token.
         ValueError: an unknown plant or controller.
     """
+    token = check_serve_access(host, token)
     stop = stop_event or threading.Event()
     sock = bind_socket(host, port)
     runtime: Runtime | None = None
     viewer: Viewer | None = None
     server: uvicorn.Server | None = None
     server_thread: threading.Thread | None = None
+    rerun_viewer = None  # the recordings API's rerun web viewer (console.api_recordings)
+    experiments = None  # the experiment jobs (console.api_experiments)
     previous_handlers: dict[int, object] = {}
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -118,9 +135,10 @@ def serve(
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous_handlers[sig] = signal.signal(sig, on_signal)
-        runtime = Runtime(plant, controller=controller)
+        runtime = Runtime(plant, controller=controller, recordings_dir=recordings_dir, record=record)
+        presets = PresetStore()
         runtime.start()
-        viewer = Viewer(runtime, host=host, port=viser_port)
+        viewer = Viewer(runtime, host=host, port=viser_port, token=token, presets=presets)
         viewer.start()
         if stop.is_set():  # interrupted while starting
             return
@@ -130,9 +148,14 @@ def serve(
             viser_url=_url(host, viewer.port),
             docs_url=_url(host, api_port, "/docs"),
         )
-        app = create_app(runtime, urls.viser_url)
+        app = create_app(runtime, urls.viser_url, token=token, presets=presets)
+        rerun_viewer = app.state.rerun_viewer  # stopped below, with the servers
+        experiments = app.state.experiments  # running experiment processes, stopped below
         config = uvicorn.Config(
-            app, log_level="warning", access_log=False, timeout_graceful_shutdown=3, lifespan="off"
+            app, log_level="warning", access_log=False, timeout_graceful_shutdown=3, lifespan="off",
+            # telemetry frames are ~1 kB of JSON: compressing them per client costs the loop's
+            # interpreter lock more than it saves on loopback or a lab network
+            ws_per_message_deflate=False,
         )
         server = uvicorn.Server(config)
         server_thread = threading.Thread(
@@ -145,6 +168,11 @@ def serve(
             if not stop.is_set():
                 raise RuntimeError("the REST API server did not start (see the log above)")
             return
+        # Everything is loaded (numpy, Pinocchio, viser, FastAPI, the URDF: ~250k objects). A full
+        # garbage collection walks all of them, about 75 ms with the interpreter lock held, which
+        # stalls the control loop for some 20 ticks; frozen, they are left out of every collection.
+        gc.collect()
+        gc.freeze()
         if on_ready is not None:
             on_ready(urls)
         while not stop.wait(0.25):
@@ -158,6 +186,10 @@ def serve(
             server_thread.join(timeout=5.0)
         if viewer is not None:
             viewer.stop()
+        if rerun_viewer is not None:
+            rerun_viewer.close()
+        if experiments is not None:
+            experiments.close()  # no experiment process outlives the console
         if runtime is not None:
             runtime.stop()
         sock.close()

@@ -1,19 +1,25 @@
 """The viser 3D view and operator GUI of a :class:`~console.runtime.Runtime`.
 
-:class:`Viewer` shows the running plant's URDF (via ``viser.extras.ViserUrdf``)
+:class:`Viewer` shows the running plant's URDF with a translucent ghost at the goal,
+the payload and the end-effector trail (:class:`console.arm_scene.ArmScene`)
 and, in ``add_folder`` blocks:
 
-- "Plant": a plant dropdown, the loop status and a reset button;
+- "Plant": a plant dropdown, the loop status, Pause / Run (the simulation
+  freezes in sim time) and a reset button;
 - "Controller": the control mode (open-loop, ct-mpc, fs-mpc, ts-mpc,
   integrator, the adaptive mrac-mpc, mrac-direct, composite-mpc, and on the
   Grub the inertia estimators ls-mpc, rls-mpc, mhe-mpc) and its status (rate
   achieved, last and median step time, deadline misses, solver failures,
   faults);
-- "Goal": steps or a sine (amplitude, hold time or period, which joints) with
-  Start and Stop;
+- "Goal": steps or a sine (amplitude, hold time or period, which joints), or a
+  goal script typed in the text format of :mod:`controllers.goals` (poses as
+  steps, ``grasp``/``release`` that attach and detach the payload), built pose by
+  pose with "Add this pose", looped or not; "Run pick-and-place demo" loads the
+  shipped script and runs it under its controller; Start and Stop;
 - "Gains": one folder per joint with a slider per MPC weight; the gains, their
   descriptions and slider ranges come from the pydantic schema
-  (:mod:`controllers.gains`, ``json_schema_extra``);
+  (:mod:`controllers.gains`, ``json_schema_extra``); a change applies once the
+  slider has been let go;
 - "Adaptation" (folded away): the adaptive law (none, mrac-mpc, mrac-direct,
   composite-mpc, switched live on the running adaptive controller), its
   status, theta save / load / reset, one folder per adapted link with
@@ -24,7 +30,16 @@ and, in ``add_folder`` blocks:
 - "Command": one slider per input (chamber pressure in kPa for the pneumatic
   arms, q_des in degrees for Baxter), live only in open loop (in closed loop
   they show the controller's command), and payload buttons 0, 1, 2, 3 lb;
-- "Plots": q, q_goal and q_ref per joint (deg) and the controller's step time (us).
+- "Plots" (:mod:`console.live_plots`): q, q_goal and q_ref per joint (deg) with the
+  gain changes marked, chamber pressures and commands (kPa), and the controller's
+  step time (us);
+- "Presets" (folded away): save what runs as a named preset, load one, or reset the
+  gains to the controller's defaults (:mod:`console.presets`).
+
+With an operator token (``softarm serve --token``, :mod:`console.access`) each client
+gets a token field of its own at the top of the panel; until it holds the token, every
+callback that would change the plant puts its widget back and says "view-only"
+(:meth:`Viewer._guard`); engaging the e-stop stays open to everyone.
 
 It never touches physics: it reads :meth:`Runtime.snapshot` and
 :meth:`Runtime.history` from its own thread, moving the 3D model at most at
@@ -51,12 +66,13 @@ import numpy as np
 import viser
 import viser.uplot
 import yourdfpy
-from viser.extras import ViserUrdf
 
 import plant
 from plant.interface import InputKind, PlantInfo
 
-from controllers.adaptive import ADAPTIVE_LAWS
+from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains
+from console import live_plots
+from console.arm_scene import ArmScene
 from console.control import (
     OPEN_LOOP,
     AdaptiveGainField,
@@ -66,15 +82,15 @@ from console.control import (
     GainField,
     adaptive_gain_fields,
 )
-from console.goal import LiveGoal, build_sine, build_steps
+from console.access import VIEW_ONLY_MESSAGE, ClientTokens
+from console.goal import LiveGoal, append_pose, build_sine, build_steps, demo_scripts, parse_goal_text
+from console.presets import PresetStore, load_preset, reset_gains, save_preset
 from console.runtime import History, Runtime, Snapshot, ThetaHistory
 
 __all__ = ["Viewer", "load_urdf", "PAYLOAD_BUTTONS_LB"]
 
 logger = logging.getLogger(__name__)
 
-_PLOT_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf")
-_PLOT_WINDOW_S = 10.0
 _PACKAGE_PREFIX = "package://"
 # Where the camera looks from, relative to the robot's bounding box (in box
 # diagonals): the side from which each arm's motion plane is best seen.
@@ -86,17 +102,18 @@ _CAMERA_DIRECTIONS = {
 # A slider the operator moved less than this long ago is not pulled back to the
 # runtime's command (the callback may not have reached the runtime yet).
 _USER_GRACE_S = 0.5
-_GOAL_DASH = (6.0, 4.0)
-_REF_DASH = (2.0, 3.0)
 PAYLOAD_BUTTONS_LB = ("0", "1", "2", "3")
 """The payload buttons, in lb (the thesis's payloads; 3 lb is King Louie's maximum)."""
-# An adaptive gain slider applies its value once it has not moved for this long (let go).
+# A gain slider (MPC weight or adaptive gain) applies its value once it has not moved for this long (let go).
 _RELEASE_S = 0.3
 # theta plots refresh at most this often, s (the history holds a sample per 0.1 s).
 _THETA_PLOT_PERIOD_S = 0.5
 # The saved theta files are listed again at most this often, s.
 _THETA_FILES_PERIOD_S = 2.0
 _NO_THETA_FILE = "(none saved)"
+_NO_PRESET = "(none saved)"
+# The saved presets are listed again at most this often, s.
+_PRESETS_PERIOD_S = 2.0
 # Goal folder defaults and ranges.
 _GOAL_AMPLITUDE_DEG = (-90.0, 90.0, 1.0, 20.0)  # min, max, step, initial
 _GOAL_HOLD_S = (0.5, 20.0, 0.5, 4.0)
@@ -166,6 +183,9 @@ class _GoalWidgets:
     period_s: viser.GuiSliderHandle
     joints: list[viser.GuiCheckboxHandle]
     status: viser.GuiMarkdownHandle
+    script: viser.GuiTextHandle  # kind "script": a goal script (pick-and-place: grasp/release lines)
+    loop: viser.GuiCheckboxHandle
+    script_buttons: list[viser.GuiButtonHandle]  # shown with kind "script" only
 
 
 @dataclass
@@ -194,18 +214,19 @@ class _PlantView:
 
     serial: int
     info: PlantInfo
-    root: viser.FrameHandle
-    urdf: ViserUrdf
-    cfg_index: np.ndarray  # where info.joint_names[i] sits in the URDF's actuated joints
-    n_cfg: int
+    scene: ArmScene
     folders: list[viser.GuiFolderHandle] = field(default_factory=list)
     sliders: list[viser.GuiSliderHandle] = field(default_factory=list)
     gain_sliders: dict[tuple[str, int], viser.GuiSliderHandle] = field(default_factory=dict)
+    pending_gains: dict[tuple[str, int], tuple[float, float]] = field(default_factory=dict)  # -> (value, when)
     goal: _GoalWidgets | None = None
     adaptation: _AdaptationWidgets | None = None
     plot: viser.GuiUplotHandle | None = None
+    pressure_plot: viser.GuiUplotHandle | None = None
     step_plot: viser.GuiUplotHandle | None = None
-    last_q_rad: np.ndarray | None = None
+    gain_change_times_s: list[float] = field(default_factory=list)  # sim times, for the plot markers
+    shown_gains: tuple[object, object] | None = None  # (weights, adaptive gains) last seen
+    last_t_s: float = -math.inf  # sim time of the last refresh (a reset goes back)
     last_goal_status: str = ""
 
 
@@ -253,6 +274,17 @@ def _goal_status(goal: LiveGoal, t_s: float) -> str:
     return f"holding q_goal = [{q_deg}] deg"
 
 
+def _adaptive_gain_value(gains: AdaptiveGains, key: tuple[str, int, int]) -> float:
+    """The value of one adaptive slider's gain: ``(name, link, element)``, -1 where unused."""
+    name, i, j = key
+    value = getattr(gains, name)
+    if name == "alpha_ref":
+        return float(value[i])
+    if name in ("gamma", "sigma"):
+        return float(value[i][j])
+    return float(value)
+
+
 def _on_step(value: float, lo: float, hi: float, step: float) -> float:
     """``value`` rounded to a multiple of ``step`` and clipped to ``lo .. hi`` (what a slider can show)."""
     return float(np.clip(round(value / step) * step, lo, hi))
@@ -292,6 +324,9 @@ class Viewer:
             :attr:`port`). 0 picks any free port.
         scene_rate_hz: most 3D updates per second (<= 30).
         gui_rate_hz: plot, status and slider refreshes per second.
+        token: the operator token (:mod:`console.access`): each client enters it in a field
+            of its own; until then its GUI is view-only (:meth:`_guard`). None: no token.
+        presets: where the "Presets" folder saves and loads (default ``recordings/presets``).
     """
 
     def __init__(
@@ -302,8 +337,14 @@ class Viewer:
         port: int = 8080,
         scene_rate_hz: float = 30.0,
         gui_rate_hz: float = 10.0,
+        token: str | None = None,
+        presets: PresetStore | None = None,
     ) -> None:
         self._runtime = runtime
+        self._access = ClientTokens(token)  # which clients entered the operator token (all, without one)
+        self._presets = presets if presets is not None else PresetStore()
+        self._preset_dropdown: viser.GuiDropdownHandle[str] | None = None
+        self._last_presets_s = 0.0
         self._host = host
         self._requested_port = port
         self._scene_period_s = 1.0 / min(scene_rate_hz, 30.0)
@@ -315,6 +356,8 @@ class Viewer:
         self._status: viser.GuiMarkdownHandle | None = None
         self._controller_status: viser.GuiMarkdownHandle | None = None
         self._estop_button: viser.GuiButtonHandle | None = None
+        self._pause_button: viser.GuiButtonHandle | None = None
+        self._resume_button: viser.GuiButtonHandle | None = None
         self._clear_estop_button: viser.GuiButtonHandle | None = None
         self._urdf_cache: dict[Path, yourdfpy.URDF] = {}  # Baxter's meshes take seconds to load
         self._command_lock = threading.Lock()  # slider callbacks' read-modify-write of u
@@ -336,6 +379,10 @@ class Viewer:
         self._server = server
         server.scene.set_up_direction("+z")
         self._build_static_gui(server)
+        self._build_presets(server)
+        if self._access.required:
+            server.on_client_connect(self._add_token_input)
+            server.on_client_disconnect(lambda client: self._access.forget(client.client_id))
         self._build_plant_view(self._runtime.snapshot())
         self._stop_event.clear()
         self._thread = threading.Thread(target=self._run, name="softarm-viewer", daemon=True)
@@ -383,6 +430,13 @@ class Viewer:
                 "Plant", self._runtime.plant_names, initial_value=self._runtime.plant
             )
             self._status = server.gui.add_markdown("starting...")
+            pause = self._pause_button = server.gui.add_button(
+                "Pause", icon=viser.Icon.PLAYER_PAUSE,
+                hint="freeze the simulation: physics, controller and goal script stand still",
+            )
+            resume = self._resume_button = server.gui.add_button(
+                "Run", icon=viser.Icon.PLAYER_PLAY, visible=False, hint="run the simulation from where it stands",
+            )
             reset = server.gui.add_button("Reset plant", icon=viser.Icon.REFRESH)
         with server.gui.add_folder("Controller", order=1):
             self._controller_dropdown = server.gui.add_dropdown(
@@ -395,8 +449,8 @@ class Viewer:
 
         @self._plant_dropdown.on_update
         def _(event: viser.GuiEvent) -> None:
-            if event.client is None:  # set by the viewer itself after a switch
-                return
+            if event.client is None or not self._guard(event, lambda: self._runtime.plant):
+                return  # set by the viewer itself after a switch, or a view-only client
             name = event.target.value
             if name == self._runtime.plant:
                 return
@@ -407,8 +461,8 @@ class Viewer:
 
         @self._controller_dropdown.on_update
         def _(event: viser.GuiEvent) -> None:
-            if event.client is None:  # following the runtime
-                return
+            if event.client is None or not self._guard(event, lambda: self._runtime.controller):
+                return  # following the runtime, or a view-only client
             self._touches.touch(event.target)
             name = event.target.value
             if name == self._runtime.controller:
@@ -419,8 +473,23 @@ class Viewer:
                 self._notify(event, "Controller not switched", str(err))
 
         @reset.on_click
-        def _(_event: viser.GuiEvent) -> None:
-            self._runtime.reset()
+        def _(event: viser.GuiEvent) -> None:
+            if self._guard(event):
+                self._runtime.reset()
+
+        @pause.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if not self._guard(event):
+                return
+            try:
+                self._runtime.pause()
+            except RuntimeError as err:  # the e-stop is engaged
+                self._notify(event, "Not paused", str(err))
+
+        @resume.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if self._guard(event):
+                self._runtime.resume()
 
         @estop.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -432,6 +501,8 @@ class Viewer:
 
         @clear.on_click
         def _(event: viser.GuiEvent) -> None:
+            if not self._guard(event):  # engaging needs no token (console.access.OPEN_WRITES); clearing does
+                return
             try:
                 self._runtime.clear_estop()
             except RuntimeError as err:
@@ -448,19 +519,13 @@ class Viewer:
         urdf_model = self._urdf_cache.get(info.urdf_path)
         if urdf_model is None:
             urdf_model = self._urdf_cache[info.urdf_path] = load_urdf(info.urdf_path)
-        # Own the root frame: removing it removes the whole robot in one go
-        # (ViserUrdf.remove() removes children twice and warns).
-        root = server.scene.add_frame("/robot", show_axes=False)
-        urdf = ViserUrdf(server, urdf_model, root_node_name="/robot")
-        actuated = list(urdf.get_actuated_joint_names())
-        missing = [name for name in info.joint_names if name not in actuated]
-        if missing:
-            logger.warning("joints %s of %s are not in its URDF; not shown", missing, info.name)
-        cfg_index = np.array([actuated.index(n) if n in actuated else -1 for n in info.joint_names])
+        scene = ArmScene(server, urdf_model, info)
+        if scene.missing_joints:
+            logger.warning("joints %s of %s are not in its URDF; not shown", scene.missing_joints, info.name)
         self._aim_camera(server, urdf_model, info.name)
 
         view = _PlantView(
-            serial=snap.plant_serial, info=info, root=root, urdf=urdf, cfg_index=cfg_index, n_cfg=len(actuated)
+            serial=snap.plant_serial, info=info, scene=scene
         )
         with self._folder(view, "Goal", 2):
             view.goal = self._add_goal_inputs(view)
@@ -480,11 +545,11 @@ class Viewer:
                 hint=f"attach a payload mid-run (0 removes it); at most {info.max_payload_kg / plant.LB_KG:.2f} lb",
             )
         with self._folder(view, "Plots", 5):
-            view.plot, view.step_plot = self._add_plots(snap)
+            self._add_plots(view, snap)
 
         @payload.on_click
         def _(event: viser.GuiEvent) -> None:
-            if self._runtime.snapshot().plant_serial != view.serial:
+            if self._runtime.snapshot().plant_serial != view.serial or not self._guard(event):
                 return
             try:
                 self._runtime.set_payload_lb(float(event.target.value))
@@ -509,7 +574,10 @@ class Viewer:
         server = self._server
         assert server is not None
         info = view.info
-        kind = server.gui.add_dropdown("Kind", ("steps", "sine"), initial_value="steps")
+        kind = server.gui.add_dropdown(
+            "Kind", ("steps", "sine", "script"), initial_value="steps",
+            hint="script: a goal script typed or built here (poses, grasp and release; see the README)",
+        )
         lo, hi, step, initial = _GOAL_AMPLITUDE_DEG
         amplitude = server.gui.add_slider(
             "Amplitude (deg)", min=lo, max=hi, step=step, initial_value=initial,
@@ -525,18 +593,63 @@ class Viewer:
             server.gui.add_checkbox(f"J{j + 1} {name}", initial_value=True, hint=f"move {name}")
             for j, name in enumerate(info.joint_names)
         ]
+        demos = demo_scripts(info.name)
+        demo = demos.get("pick-and-place")
+        script = server.gui.add_text(
+            "Script", demo.text if demo is not None else "", multiline=True, visible=False,
+            hint="step t=.. q=.. deg / grasp t=.. payload=3lb / release t=.. / end t=..",
+        )
+        loop = server.gui.add_checkbox("Loop", initial_value=True, visible=False, hint="start over at the end")
+        add_pose = server.gui.add_button(
+            "Add this pose", icon=viser.Icon.PLUS, visible=False,
+            hint="append the arm's current pose as the next step, held for Hold (s)",
+        )
+        script_buttons = [add_pose]
+        if demo is not None:
+            run_demo = server.gui.add_button(
+                "Run pick-and-place demo", icon=viser.Icon.ROBOT, visible=False,
+                hint=f"load the shipped script, switch to {demo.controller} and run it in a loop",
+            )
+            script_buttons.append(run_demo)
+
+            @run_demo.on_click
+            def _(event: viser.GuiEvent) -> None:
+                if self._runtime.snapshot().plant_serial != view.serial or not self._guard(event):
+                    return
+                script.value = demo.text
+                loop.value = True
+                try:
+                    if self._runtime.estop_status().engaged:
+                        raise ValueError("the emergency stop is engaged; clear it first")
+                    if demo.controller is not None and demo.controller in self._runtime.controller_names:
+                        self._runtime.set_controller(demo.controller)
+                    self._runtime.start_goal("text", parse_goal_text(demo.text, info), repeat=True)
+                except (ValueError, RuntimeError) as err:
+                    self._notify(event, "Demo not started", str(err))
+
         start = server.gui.add_button("Start", icon=viser.Icon.PLAYER_PLAY)
         stop = server.gui.add_button("Stop", icon=viser.Icon.PLAYER_STOP)
         status = server.gui.add_markdown("holding")
-        widgets = _GoalWidgets(kind, amplitude, hold, period, joints, status)
+        widgets = _GoalWidgets(kind, amplitude, hold, period, joints, status, script, loop, script_buttons)
+
+        @add_pose.on_click
+        def _(event: viser.GuiEvent) -> None:
+            snap = self._runtime.snapshot()
+            if snap.plant_serial != view.serial or not self._guard(event):
+                return
+            try:
+                script.value = append_pose(script.value, snap.measurement.q_rad, hold.value)
+            except ValueError as err:
+                self._notify(event, "Pose not added", str(err))
 
         @start.on_click
         def _(event: viser.GuiEvent) -> None:
-            self._start_goal(event, view.serial, widgets)
+            if self._guard(event):
+                self._start_goal(event, view.serial, widgets)
 
         @stop.on_click
-        def _(_event: viser.GuiEvent) -> None:
-            if self._runtime.snapshot().plant_serial == view.serial:
+        def _(event: viser.GuiEvent) -> None:
+            if self._runtime.snapshot().plant_serial == view.serial and self._guard(event):
                 self._runtime.stop_goal()
 
         return widgets
@@ -547,9 +660,12 @@ class Viewer:
             return
         joints = tuple(j for j, box in enumerate(widgets.joints) if box.value)
         try:
-            if not joints:
+            if not joints and widgets.kind.value != "script":
                 raise ValueError("tick at least one joint")
-            if widgets.kind.value == "sine":
+            if widgets.kind.value == "script":
+                script = parse_goal_text(widgets.script.value, snap.info)
+                self._runtime.start_goal("text", script, repeat=widgets.loop.value)
+            elif widgets.kind.value == "sine":
                 script = build_sine(snap.info, widgets.amplitude_deg.value, widgets.period_s.value, joints)
                 self._runtime.start_goal("sine", script, repeat=True)
             else:
@@ -585,23 +701,44 @@ class Viewer:
         return sliders
 
     def _gain_callback(self, serial: int, gain: GainField, joint: int) -> Callable[[viser.GuiEvent], None]:
-        """A callback that sets one joint's value of one gain (validated by the schema)."""
+        """A callback that queues one joint's value of one gain; :meth:`_apply_gain_edits` applies
+        it once the slider has been let go (validated by the schema then)."""
 
         def on_update(event: viser.GuiEvent) -> None:
             if event.client is None:  # moved by the viewer to follow the runtime
                 return
+            if not self._guard(event, lambda: getattr(self._runtime.weights, gain.name)[joint]):
+                return
             self._touches.touch(event.target)
+            view = self._view
+            if view is None or view.serial != serial:
+                return
             with self._gains_lock:
-                if self._runtime.snapshot().plant_serial != serial:
-                    return
-                values = list(getattr(self._runtime.weights, gain.name))
-                values[joint] = float(event.target.value)
-                try:
-                    self._runtime.patch_weights({gain.name: values})
-                except ValueError as err:
-                    self._notify(event, "Gain refused", str(err))
+                view.pending_gains[(gain.name, joint)] = (float(event.target.value), time.monotonic())
 
         return on_update
+
+    def _apply_gain_edits(self, view: _PlantView) -> None:
+        """Apply the weight sliders that have been let go (none moved for ``_RELEASE_S``), in one patch:
+        a drag is one change of the controller (and one marker in the plots), not dozens."""
+        now = time.monotonic()
+        with self._gains_lock:
+            if not view.pending_gains or any(now - when < _RELEASE_S for _v, when in view.pending_gains.values()):
+                return
+            edits, view.pending_gains = view.pending_gains, {}
+        if self._runtime.snapshot().plant_serial != view.serial:  # sliders of a plant that is gone
+            return
+        weights = self._runtime.weights
+        patch: dict[str, list[float]] = {}
+        for (name, joint), (value, _when) in edits.items():
+            values = patch.setdefault(name, list(getattr(weights, name)))
+            values[joint] = value
+        try:
+            self._runtime.patch_weights(patch)
+        except ValueError as err:
+            logger.warning("gains refused: %s", err)
+            for client in self._clients():
+                client.add_notification("Gain refused", str(err), auto_close_seconds=5.0, color="red")
 
     # -- adaptation --------------------------------------------------------------
 
@@ -647,8 +784,8 @@ class Viewer:
 
         @law.on_update
         def _(event: viser.GuiEvent) -> None:
-            if event.client is None:  # following the runtime
-                return
+            if event.client is None or not self._guard(event, lambda: self._runtime.law or "none"):
+                return  # following the runtime, or a view-only client
             self._touches.touch(event.target)
             if self._runtime.snapshot().plant_serial != view.serial or event.target.value == self._runtime.law:
                 return
@@ -660,7 +797,7 @@ class Viewer:
 
         @save.on_click
         def _(event: viser.GuiEvent) -> None:
-            if self._runtime.snapshot().plant_serial != view.serial:
+            if self._runtime.snapshot().plant_serial != view.serial or not self._guard(event):
                 return
             try:
                 saved = self._runtime.save_theta(name.value.strip() or None)
@@ -674,6 +811,8 @@ class Viewer:
         def _(event: viser.GuiEvent) -> None:
             if self._runtime.snapshot().plant_serial != view.serial or files.value == _NO_THETA_FILE:
                 return
+            if not self._guard(event):
+                return
             try:
                 self._runtime.load_theta(files.value)
             except (ValueError, LookupError, RuntimeError) as err:
@@ -683,7 +822,7 @@ class Viewer:
 
         @reset.on_click
         def _(event: viser.GuiEvent) -> None:
-            if self._runtime.snapshot().plant_serial != view.serial:
+            if self._runtime.snapshot().plant_serial != view.serial or not self._guard(event):
                 return
             try:
                 self._runtime.reset_theta()
@@ -711,6 +850,8 @@ class Viewer:
         @slider.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client is None:  # moved by the viewer to follow the runtime
+                return
+            if not self._guard(event, lambda: _adaptive_gain_value(self._runtime.adaptive_gains, key)):
                 return
             self._touches.touch(event.target)
             with self._adaptive_lock:
@@ -762,17 +903,14 @@ class Viewer:
         plots = []
         start = 0
         for i, (joint, elements) in enumerate(zip(links, layout)):
+            colors = live_plots.PLOT_COLORS
             series = [viser.uplot.Series(label="t (s)")]
             for j, element in enumerate(elements):
-                series.append(viser.uplot.Series(label=element, stroke=_PLOT_COLORS[j % len(_PLOT_COLORS)],
-                                                 width=1.5, dash=None if j < len(_PLOT_COLORS) else _GOAL_DASH))
-            plots.append(server.gui.add_uplot(
-                data=self._theta_data(history, start, len(elements)),
-                series=tuple(series),
-                title=f"theta, link {i + 1} {joint}",
-                scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
-                legend=viser.uplot.Legend(show=True),
-                aspect=1.6,
+                series.append(viser.uplot.Series(label=element, stroke=colors[j % len(colors)], width=1.5,
+                                                 dash=None if j < len(colors) else live_plots.GOAL_DASH))
+            plots.append(live_plots.chart(
+                server.gui, self._theta_data(history, start, len(elements)), tuple(series),
+                f"theta, link {i + 1} {joint}", 1.6,
             ))
             start += len(elements)
         return plots
@@ -878,6 +1016,8 @@ class Viewer:
         def on_update(event: viser.GuiEvent) -> None:
             if event.client is None:  # moved by the viewer to follow the runtime
                 return
+            if not self._guard(event, lambda: self._runtime.snapshot().u[index] * scale):
+                return
             self._touches.touch(event.target)
             # viser runs callbacks in a thread pool: serialize the read-modify-write
             # so two sliders moved together do not undo each other.
@@ -897,79 +1037,26 @@ class Viewer:
 
     # -- plots -------------------------------------------------------------------
 
-    def _add_plots(self, snap: Snapshot) -> tuple[viser.GuiUplotHandle, viser.GuiUplotHandle]:
-        """q (solid), q_goal (dashed) and q_ref (dotted) per joint, in deg; the controller's step time, in us."""
+    def _add_plots(self, view: _PlantView, snap: Snapshot) -> None:
+        """The live charts of :mod:`console.live_plots`: angles (with gain-change markers),
+        pressures and commands, and the controller's step time."""
         server = self._server
         assert server is not None
-        names = snap.info.joint_names
+        info = snap.info
         history = self._runtime.history()
-        series = [viser.uplot.Series(label="t (s)")]
-        for i in range(len(names)):
-            color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
-            series.append(viser.uplot.Series(label=f"J{i + 1} q", stroke=color, width=2))
-        for i in range(len(names)):
-            color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
-            series.append(viser.uplot.Series(label=f"J{i + 1} goal", stroke=color, width=1.5, dash=_GOAL_DASH))
-        for i in range(len(names)):
-            color = _PLOT_COLORS[i % len(_PLOT_COLORS)]
-            series.append(viser.uplot.Series(label=f"J{i + 1} q_ref", stroke=color, width=1, dash=_REF_DASH))
-        scales = {"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)}
-        angles = server.gui.add_uplot(
-            data=self._angle_data(history),
-            series=tuple(series),
-            title="Joint angles q, goals and q_ref (deg; q_ref = goal without adaptation)",
-            scales=scales,
-            legend=viser.uplot.Legend(show=True),
-            aspect=1.4,
+        view.plot = live_plots.chart(
+            server.gui, live_plots.angle_data(history), live_plots.angle_series(info.n_joints),
+            "Joint angles q, goals and q_ref (deg; q_ref = goal without adaptation; dots: gain changes)", 1.4,
         )
-        steps = server.gui.add_uplot(
-            data=self._step_data(history, snap.control.rate_hz),
-            series=(
-                viser.uplot.Series(label="t (s)"),
-                viser.uplot.Series(label="step (us)", stroke="#444444", width=1.5),
-                viser.uplot.Series(label="period (us)", stroke="#d62728", width=1, dash=_GOAL_DASH),
-            ),
-            title="Controller step time (us, longest per 10 ms)",
-            scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
-            legend=viser.uplot.Legend(show=True),
-            aspect=2.2,
+        pneumatic = info.input_kind == InputKind.PRESSURE
+        view.pressure_plot = live_plots.chart(
+            server.gui, live_plots.pressure_data(history, info), live_plots.pressure_series(info),
+            "Chamber pressures (solid) and commands (dashed), kPa" if pneumatic else "Commanded q_des (deg)", 1.8,
         )
-        return angles, steps
-
-    @staticmethod
-    def _window(history: History) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of the last ``_PLOT_WINDOW_S`` of ``history`` (at least two, repeated if need be)."""
-        t_s = history.t_s
-        if len(t_s) >= 2:
-            keep = np.flatnonzero(t_s >= t_s[-1] - _PLOT_WINDOW_S)
-        else:
-            keep = np.arange(len(t_s))
-        if len(keep) == 0:
-            return np.array([0.0, 1e-3]), np.array([], int)
-        if len(keep) < 2:  # uPlot wants at least two points
-            return np.array([t_s[keep[0]], t_s[keep[0]] + 1e-3]), np.repeat(keep, 2)
-        return t_s[keep], keep
-
-    @classmethod
-    def _angle_data(cls, history: History) -> tuple[np.ndarray, ...]:
-        """t, then q, q_goal and q_ref per joint, in deg."""
-        t_s, keep = cls._window(history)
-        n = history.q_rad.shape[1]
-        if len(keep) == 0:
-            zeros = np.zeros(2)
-            return (t_s, *([zeros] * (3 * n)))
-        q_deg = np.rad2deg(history.q_rad[keep])
-        goal_deg = np.rad2deg(history.q_goal_rad[keep])
-        ref_deg = np.rad2deg(history.q_ref_rad[keep])
-        return (t_s, *(q_deg[:, j] for j in range(n)), *(goal_deg[:, j] for j in range(n)),
-                *(ref_deg[:, j] for j in range(n)))
-
-    @classmethod
-    def _step_data(cls, history: History, rate_hz: float) -> tuple[np.ndarray, ...]:
-        """t, the longest step per sample and the control period, in us."""
-        t_s, keep = cls._window(history)
-        step_us = history.step_time_us[keep] if len(keep) else np.zeros(2)
-        return t_s, step_us, np.full(len(t_s), 1e6 / rate_hz)
+        view.step_plot = live_plots.chart(
+            server.gui, live_plots.step_data(history, snap.control.rate_hz), live_plots.step_series(),
+            "Controller step time (us, longest per 10 ms)", 2.2,
+        )
 
     def _remove_plant_view(self) -> None:
         view, self._view = self._view, None
@@ -977,7 +1064,7 @@ class Viewer:
             return
         for folder in view.folders:
             folder.remove()
-        view.root.remove()
+        view.scene.remove()
 
     @staticmethod
     def _aim_camera(server: viser.ViserServer, urdf_model: yourdfpy.URDF, name: str) -> None:
@@ -1003,6 +1090,112 @@ class Viewer:
         for client in server.get_clients().values():
             client.camera.look_at = tuple(center)
             client.camera.position = tuple(position)
+
+    # -- access and presets -----------------------------------------------------
+
+    def _guard(self, event: viser.GuiEvent, revert: Callable[[], object] | None = None) -> bool:
+        """Whether ``event``'s client may change the plant: it has entered the operator token
+        (or none is needed). If not, the widget is put back to ``revert()`` (the runtime's
+        value, a slider's rounded to its step; setting it runs the callbacks without a
+        client, which ignore it) and the client is told it is view-only. Every callback that
+        changes state calls this first; engaging the e-stop is the one that does not."""
+        if self._access.allowed(event.client_id):
+            return True
+        if revert is not None:
+            target = event.target
+            value = revert()
+            if isinstance(target, viser.GuiSliderHandle):
+                value = _on_step(float(value), target.min, target.max, target.step)
+            target.value = value
+        logger.info("view-only client %s: change refused", event.client_id)
+        if event.client is not None:
+            event.client.add_notification(
+                "View-only", f"{VIEW_ONLY_MESSAGE} (field at the top of the panel) to change the plant",
+                auto_close_seconds=5.0, color="yellow",
+            )
+        return False
+
+    def _add_token_input(self, client: viser.ClientHandle) -> None:
+        """An operator token field and status in ``client``'s own panel (the other clients see
+        neither what it types nor whether it may change things)."""
+        text = client.gui.add_text("Operator token", "", order=-3,
+                                   hint="the token softarm serve was started with; without it this tab is view-only")
+        status = client.gui.add_markdown(f"**view-only** · {VIEW_ONLY_MESSAGE}", order=-2.5)
+
+        @text.on_update
+        def _(event: viser.GuiEvent) -> None:
+            ok = self._access.enter(client.client_id, event.target.value)
+            status.content = "**operator** · this tab may change the plant" if ok else (
+                f"**view-only** · {VIEW_ONLY_MESSAGE}" if not event.target.value.strip()
+                else "**view-only** · that is not the operator token")
+
+    def _preset_names(self) -> tuple[str, ...]:
+        """The saved presets of the running plant first, then the others'."""
+        rows = self._presets.list()
+        plant_name = self._runtime.plant
+        names = [r["name"] for r in rows if r["plant"] == plant_name] + [
+            r["name"] for r in rows if r["plant"] != plant_name]
+        return tuple(names) or (_NO_PRESET,)
+
+    def _refresh_presets(self, *, now: bool = False) -> None:
+        """List the saved presets again (every ``_PRESETS_PERIOD_S``, or ``now``)."""
+        dropdown = self._preset_dropdown
+        t = time.monotonic()
+        if dropdown is None or (not now and t - self._last_presets_s < _PRESETS_PERIOD_S):
+            return
+        self._last_presets_s = t
+        names = self._preset_names()
+        if tuple(dropdown.options) != names:
+            dropdown.options = names
+
+    def _build_presets(self, server: viser.ViserServer) -> None:
+        """The "Presets" folder (folded): a name, the saved presets, Save / Load / Reset to defaults
+        (:mod:`console.presets`: the mode, the MPC weights and, adaptive, the adaptive gains)."""
+        with server.gui.add_folder("Presets", order=3.2, expand_by_default=False):
+            name = server.gui.add_text("Preset name", "", hint="letters, digits, '.', '_', '-'; "
+                                       f"saved as {self._presets.folder}/<name>.toml (replaced if it exists)")
+            save = server.gui.add_button("Save preset", icon=viser.Icon.DEVICE_FLOPPY,
+                                         hint="the mode, the weights and (adaptive) the law and gains running now")
+            names = self._preset_names()
+            dropdown = self._preset_dropdown = server.gui.add_dropdown(
+                "Saved presets", names, initial_value=names[0], hint="this plant's first; another plant's is refused")
+            load = server.gui.add_button("Load preset", icon=viser.Icon.UPLOAD)
+            reset = server.gui.add_button("Reset gains to defaults", icon=viser.Icon.REFRESH,
+                                          hint="the thesis's weights and the default adaptive gains")
+
+        @save.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if not self._guard(event):
+                return
+            try:
+                saved = save_preset(self._runtime, self._presets, name.value)
+            except (ValueError, OSError) as err:
+                self._notify(event, "Preset not saved", str(err))
+                return
+            self._refresh_presets(now=True)
+            self._inform(event, "Preset saved", f"{saved.name}: {saved.plant}, {saved.controller}")
+
+        @load.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if dropdown.value == _NO_PRESET or not self._guard(event):
+                return
+            try:
+                loaded = load_preset(self._runtime, self._presets, dropdown.value)
+            except (ValueError, LookupError, OSError, RuntimeError) as err:
+                self._notify(event, "Preset not loaded", str(err))
+                return
+            self._inform(event, "Preset loaded", f"{loaded.name}: {loaded.controller}")
+
+        @reset.on_click
+        def _(event: viser.GuiEvent) -> None:
+            if not self._guard(event):
+                return
+            try:
+                reset_gains(self._runtime)
+            except (ValueError, RuntimeError) as err:
+                self._notify(event, "Gains not reset", str(err))
+                return
+            self._inform(event, "Gains reset", "the controller's default weights and adaptive gains")
 
     # ------------------------------------------------------------------ helpers
 
@@ -1055,21 +1248,14 @@ class Viewer:
         self._build_plant_view(snap)
 
     def _update_scene(self, snap: Snapshot, *, force: bool = False) -> None:
-        """Move the 3D model to the measured joint angles (skipped when unchanged)."""
+        """Move the arm to the measured joint angles and the ghost to the goal; draw the payload and
+        the end-effector trail (:class:`console.arm_scene.ArmScene`; unchanged parts are skipped)."""
         view = self._view
         if view is None or view.serial != snap.plant_serial:
             return
-        q_rad = snap.measurement.q_rad
-        if not force and view.last_q_rad is not None:
-            if np.max(np.abs(q_rad - view.last_q_rad), initial=0.0) < 1e-5:
-                return
-        if not np.all(np.isfinite(q_rad)):
-            return
-        cfg = np.zeros(view.n_cfg)
-        shown = view.cfg_index >= 0
-        cfg[view.cfg_index[shown]] = q_rad[shown]
-        view.urdf.update_cfg(cfg)
-        view.last_q_rad = q_rad.copy()
+        view.scene.update(
+            snap.measurement.q_rad, snap.q_goal_rad, snap.payload_kg, time.monotonic(), force=force
+        )
 
     def _update_gui(self, snap: Snapshot) -> None:
         """Refresh plots, status lines and widget positions from the runtime."""
@@ -1078,18 +1264,26 @@ class Viewer:
             return
         history = self._runtime.history()
         if history.q_rad.shape[1:] == (view.info.n_joints,):
+            self._note_gain_changes(view, snap.measurement.t_s)
             if view.plot is not None:
-                view.plot.data = self._angle_data(history)
+                view.plot.data = live_plots.angle_data(history, view.gain_change_times_s)
+            if view.pressure_plot is not None:
+                view.pressure_plot.data = live_plots.pressure_data(history, view.info)
             if view.step_plot is not None:
-                view.step_plot.data = self._step_data(history, snap.control.rate_hz)
+                view.step_plot.data = live_plots.step_data(history, snap.control.rate_hz)
         if self._status is not None:
             stats = snap.stats
             self._status.content = (
                 ("**EMERGENCY STOP ENGAGED** (safe state held; clear to resume)  \n" if snap.estop else "")
+                + ("**PAUSED** (sim time stands still; Run resumes)  \n" if snap.paused else "")
                 + f"**{snap.plant}** · sim t = {snap.measurement.t_s:.1f} s  \n"
                 f"loop {stats.loop_rate_hz:.0f} Hz · RTF {stats.real_time_factor:.2f} · "
                 f"payload {snap.payload_kg / plant.LB_KG:.1f} lb ({snap.payload_kg:.2f} kg)"
             )
+        if self._pause_button is not None and self._resume_button is not None:
+            if self._pause_button.visible == snap.paused:
+                self._pause_button.visible = not snap.paused
+                self._resume_button.visible = snap.paused
         clear = self._clear_estop_button
         if clear is not None and clear.disabled == snap.estop:
             clear.disabled = not snap.estop
@@ -1104,14 +1298,40 @@ class Viewer:
         if view.adaptation is not None:
             self._update_adaptation(view, view.adaptation, snap)
         self._sync_sliders(view, snap, closed=mode != OPEN_LOOP or snap.estop)
+        self._apply_gain_edits(view)
         self._sync_gains(view)
+        self._refresh_presets()
+
+    def _note_gain_changes(self, view: _PlantView, t_s: float) -> None:
+        """Remember the sim time at which the MPC weights or the adaptive gains changed (from any
+        source: a slider let go, the REST API, a preset), for the angle chart's markers."""
+        if t_s < view.last_t_s:  # a reset: earlier markers belong to another run
+            view.gain_change_times_s.clear()
+            view.scene.clear_trail()
+        view.last_t_s = t_s
+        try:
+            adaptive = self._runtime.adaptive_gains if view.adaptation is not None else None
+        except AdaptiveInactiveError:
+            adaptive = None
+        shown = (self._runtime.weights, adaptive)
+        if view.shown_gains is not None and shown != view.shown_gains:
+            view.gain_change_times_s.append(t_s)
+            del view.gain_change_times_s[:-50]
+        view.shown_gains = shown
 
     def _update_goal_widgets(self, view: _PlantView, widgets: _GoalWidgets, t_s: float) -> None:
-        """Show hold or period for the chosen kind, and the goal's status."""
-        steps = widgets.kind.value == "steps"
-        if widgets.hold_s.visible != steps:
-            widgets.hold_s.visible = steps
-            widgets.period_s.visible = not steps
+        """Show the inputs of the chosen kind, and the goal's status."""
+        kind = widgets.kind.value
+        shown = [
+            (widgets.hold_s, kind in ("steps", "script")), (widgets.period_s, kind == "sine"),
+            (widgets.amplitude_deg, kind != "script"), (widgets.script, kind == "script"),
+            (widgets.loop, kind == "script"),
+            *((box, kind != "script") for box in widgets.joints),
+            *((button, kind == "script") for button in widgets.script_buttons),
+        ]
+        for handle, visible in shown:
+            if handle.visible != visible:
+                handle.visible = visible
         status = _goal_status(self._runtime.goal, t_s)
         if status != view.last_goal_status:
             widgets.status.content = status
@@ -1128,9 +1348,13 @@ class Viewer:
             self._touches.sync_slider(slider, float(u_i) * scale)
 
     def _sync_gains(self, view: _PlantView) -> None:
-        """Follow gains set elsewhere (REST API)."""
+        """Follow gains set elsewhere (REST API, a preset); a slider with an edit waiting stays put."""
         weights = self._runtime.weights
+        with self._gains_lock:
+            waiting = set(view.pending_gains)
         for (name, joint), slider in view.gain_sliders.items():
+            if (name, joint) in waiting:
+                continue
             values = getattr(weights, name, None)
             if values is not None and joint < len(values):
                 self._touches.sync_slider(slider, float(values[joint]))

@@ -125,6 +125,21 @@ def _pump(stream, sink: queue.Queue) -> None:
     stream.close()
 
 
+_SCRATCH_RECORDINGS: list[str] = []
+
+
+def _scratch_recordings_dir() -> str:
+    """One temporary folder per test session for the recordings of `softarm serve` subprocesses."""
+    if not _SCRATCH_RECORDINGS:
+        import atexit
+        import shutil
+        import tempfile
+
+        _SCRATCH_RECORDINGS.append(tempfile.mkdtemp(prefix="softarm-test-recordings-"))
+        atexit.register(shutil.rmtree, _SCRATCH_RECORDINGS[0], ignore_errors=True)
+    return _SCRATCH_RECORDINGS[0]
+
+
 @contextlib.contextmanager
 def run_serve(*extra_args: str, api_port: int | None = None, viser_port: int | None = None
               ) -> Iterator[ServeProcess]:
@@ -132,6 +147,8 @@ def run_serve(*extra_args: str, api_port: int | None = None, viser_port: int | N
     api_port = api_port or free_port()
     viser_port = viser_port or free_port()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # `softarm serve` records every run: into a scratch folder, not the checkout's recordings/
+    env.setdefault("SOFTARM_RECORDINGS_DIR", _scratch_recordings_dir())
     cmd = [sys.executable, "-m", "console.cli", "serve", "--port", str(api_port),
            "--viser-port", str(viser_port), *extra_args]
     proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE,

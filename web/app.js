@@ -1,10 +1,34 @@
 // softarm operator page: polls /api/health, /api/state and /api/controller, embeds the viser view,
-// attaches payloads (PUT /api/payload) and engages / clears the emergency stop (POST /api/estop[/clear]).
+// attaches payloads (PUT /api/payload), engages / clears the emergency stop (POST /api/estop[/clear]),
+// pauses / runs / resets the simulation (/api/run), lists the recordings (/api/recordings) and runs
+// headless experiments (/api/experiments).
 "use strict";
 
 const POLL_MS = 500;
 
 const $ = (id) => document.getElementById(id);
+
+// Operator token (softarm serve --token): typed into the header's field, kept in this tab's
+// sessionStorage (gone when the tab closes) and sent with every request as X-Softarm-Token.
+// Without it the page still shows everything; changes are answered 401 ("needs the operator token").
+const TOKEN_KEY = "softarm-operator-token";
+const plainFetch = window.fetch.bind(window);
+window.fetch = (input, init = {}) => {
+  const token = window.sessionStorage.getItem(TOKEN_KEY);
+  if (!token) return plainFetch(input, init);
+  const headers = new Headers(init.headers || {});
+  headers.set("X-Softarm-Token", token);
+  return plainFetch(input, { ...init, headers });
+};
+const tokenInput = $("operator-token");
+if (tokenInput) {
+  tokenInput.value = window.sessionStorage.getItem(TOKEN_KEY) || "";
+  tokenInput.addEventListener("change", () => {
+    const token = tokenInput.value.trim();
+    if (token) window.sessionStorage.setItem(TOKEN_KEY, token);
+    else window.sessionStorage.removeItem(TOKEN_KEY);
+  });
+}
 
 function fmt(value, digits) {
   return typeof value === "number" && Number.isFinite(value) ? value.toFixed(digits) : "\u2013";
@@ -182,3 +206,266 @@ async function poll() {
 }
 
 poll();
+
+// -- Recordings (GET /api/recordings, /api/recordings/current): every run of the console is a rerun
+// file; list them with size and length, download, delete (not the one being written), and open one in
+// rerun's web viewer (POST /api/recordings/{name}/open starts it on 127.0.0.1 and answers its URL).
+
+const RECORDINGS_POLL_MS = 3000;
+
+function fmtSize(bytes) {
+  if (bytes < 1e6) return `${(bytes / 1e3).toFixed(0)} kB`;
+  return `${(bytes / 1e6).toFixed(1)} MB`;
+}
+
+function fmtLength(seconds) {
+  if (typeof seconds !== "number" || !Number.isFinite(seconds)) return "\u2013";
+  if (seconds < 120) return `${seconds.toFixed(1)} s`;
+  return `${Math.floor(seconds / 60)} min ${Math.round(seconds % 60)} s`;
+}
+
+function showRecordingsError(message) {
+  const error = $("recordings-error");
+  error.hidden = !message;
+  error.textContent = message || "";
+}
+
+async function answerOf(response) {
+  let body = {};
+  try {
+    body = await response.json();
+  } catch (err) {
+    body = {};
+  }
+  if (!response.ok) throw new Error(body.detail || `HTTP ${response.status}`);
+  return body;
+}
+
+async function openInRerun(name, button) {
+  button.disabled = true;
+  const previous = button.textContent;
+  button.textContent = "starting\u2026";
+  try {
+    const answer = await answerOf(
+      await fetch(`/api/recordings/${encodeURIComponent(name)}/open`, { method: "POST" }),
+    );
+    const link = $("rerun-link");
+    link.href = answer.url;
+    link.textContent = `${answer.name} in rerun`;
+    $("rerun-open").hidden = false;
+    showRecordingsError(null);
+    window.open(answer.url, "_blank", "noopener");
+  } catch (err) {
+    showRecordingsError(`open in rerun failed: ${err.message}`);
+  } finally {
+    button.disabled = false;
+    button.textContent = previous;
+  }
+}
+
+async function deleteRecording(name) {
+  if (!window.confirm(`Delete the recording ${name}? This cannot be undone.`)) return;
+  try {
+    await answerOf(await fetch(`/api/recordings/${encodeURIComponent(name)}`, { method: "DELETE" }));
+    showRecordingsError(null);
+  } catch (err) {
+    showRecordingsError(`delete refused: ${err.message}`);
+  }
+  refreshRecordings();
+}
+
+function recordingRow(rec) {
+  const row = document.createElement("tr");
+  row.dataset.name = rec.name;
+  if (rec.current) row.classList.add("current");
+  const run = row.insertCell();
+  run.className = "recording-run";
+  run.title = rec.error ? `${rec.name}: ${rec.error}` : rec.name;
+  const what = document.createElement("div");
+  what.className = "recording-what";
+  const label = [rec.plant, rec.controller].filter(Boolean).join(" / ") || rec.name;
+  what.textContent = rec.current ? `${label} (recording)` : label;
+  const facts = document.createElement("div");
+  facts.className = "recording-facts";
+  const started = rec.name.match(/^\d{8}-(\d{2})(\d{2})(\d{2})/);
+  facts.textContent = [
+    started ? `${started[1]}:${started[2]}:${started[3]}` : null,
+    fmtSize(rec.size_bytes),
+    rec.error ? "unreadable" : fmtLength(rec.duration_s),
+  ].filter(Boolean).join(" \u00b7 ");
+  run.append(what, facts);
+  const actions = row.insertCell();
+  actions.className = "recording-actions";
+  const download = document.createElement("a");
+  download.href = `/api/recordings/${encodeURIComponent(rec.name)}/download`;
+  download.textContent = "\u2913";
+  download.title = `download ${rec.name}`;
+  download.className = "download";
+  download.setAttribute("download", rec.name);
+  const open = document.createElement("button");
+  open.type = "button";
+  open.className = "open-rerun";
+  open.textContent = "rerun";
+  open.title = "open in rerun's web viewer";
+  open.addEventListener("click", () => openInRerun(rec.name, open));
+  const remove = document.createElement("button");
+  remove.type = "button";
+  remove.className = "delete";
+  remove.textContent = "\u2715";
+  remove.title = rec.current ? "being written: cannot be deleted" : `delete ${rec.name}`;
+  remove.disabled = rec.current;
+  remove.addEventListener("click", () => deleteRecording(rec.name));
+  actions.append(download, open, remove);
+  return row;
+}
+
+let recordingsTimer = null;
+
+async function refreshRecordings() {
+  window.clearTimeout(recordingsTimer);
+  try {
+    const [list, current] = await Promise.all([
+      getJson("/api/recordings"),
+      getJson("/api/recordings/current"),
+    ]);
+    const state = $("recording-state");
+    if (!current.recording) {
+      state.textContent = current.last_error ? `not recording: ${current.last_error}` : "not recording";
+      state.classList.toggle("fault", Boolean(current.last_error));
+    } else {
+      const live = current.metrics;
+      const rms = live && Object.values(live.joints).filter((v) => typeof v === "number");
+      const worst = rms && rms.length ? ` \u00b7 RMS err up to ${fmt(Math.max(...rms), 2)} deg` : "";
+      state.textContent = current.name
+        ? `recording ${current.name}${live ? ` \u00b7 ${fmtLength(live.duration_s)}` : ""}${worst}`
+        : "recording (waiting for the first rows)";
+      state.classList.remove("fault");
+    }
+    $("recordings").replaceChildren(...list.recordings.map(recordingRow));
+    $("recordings-empty").hidden = list.recordings.length > 0;
+  } catch (err) {
+    showRecordingsError(`recordings: ${err.message}`);
+  } finally {
+    recordingsTimer = window.setTimeout(refreshRecordings, RECORDINGS_POLL_MS);
+  }
+}
+
+refreshRecordings();
+
+// -- Run control (POST /api/run/pause, /api/run/start, /api/reset): the simulation freezes in sim
+// time while paused; the e-stop (above) works either way and resumes a paused run.
+
+function showError(id, message) {
+  const error = $(id);
+  error.hidden = !message;
+  error.textContent = message || "";
+}
+
+function showRun(run) {
+  $("run-pause").hidden = run.paused;
+  $("run-start").hidden = !run.paused;
+  const event = run.last_goal_event;
+  $("run-state").textContent = (run.paused ? "paused" : "running")
+    + (event ? ` \u00b7 last ${event.kind} at t = ${fmt(event.t_s, 1)} s` : "");
+}
+
+async function runControl(path) {
+  try {
+    const answer = await answerOf(await fetch(path, { method: "POST" }));
+    showError("run-error", null);
+    if ("paused" in answer) showRun(answer);
+  } catch (err) {
+    showError("run-error", `${path}: ${err.message}`);
+  }
+}
+
+$("run-pause").addEventListener("click", () => runControl("/api/run/pause"));
+$("run-start").addEventListener("click", () => runControl("/api/run/start"));
+$("run-reset").addEventListener("click", () => runControl("/api/reset"));
+
+async function pollRun() {
+  try {
+    showRun(await getJson("/api/run"));
+  } catch (err) {
+    // the main poll reports a lost connection
+  } finally {
+    window.setTimeout(pollRun, POLL_MS);
+  }
+}
+
+pollRun();
+
+// -- Experiments (GET /api/experiments, POST /api/experiments/{name}, GET /api/experiments/jobs):
+// a shipped headless experiment runs in its own low-priority process; its table (ours beside the
+// thesis's) shows here when it is done.
+
+const EXPERIMENTS_POLL_MS = 1000;
+let experimentJob = null;
+
+async function loadExperiments() {
+  try {
+    const names = await getJson("/api/experiments");
+    $("experiment-name").replaceChildren(...names.map((name) => {
+      const option = document.createElement("option");
+      option.value = name;
+      option.textContent = name;
+      return option;
+    }));
+    const jobs = await getJson("/api/experiments/jobs");
+    if (jobs.length) showJob(jobs[jobs.length - 1]);
+  } catch (err) {
+    showError("experiment-error", `experiments: ${err.message}`);
+  }
+}
+
+function showJob(job) {
+  experimentJob = job;
+  const running = job.state === "running";
+  $("experiment-run").disabled = running;
+  $("experiment-cancel").hidden = !running;
+  const progress = running ? ` \u00b7 ${job.progress_label || "starting"} ${job.progress_percent}%` : "";
+  $("experiment-state").textContent =
+    `${job.name} (job ${job.id}): ${job.state}${progress} \u00b7 ${fmt(job.elapsed_s, 0)} s`;
+  const table = $("experiment-table");
+  table.hidden = !job.table;
+  table.textContent = job.table || "";
+  showError("experiment-error", job.state === "failed" ? `${job.name} failed: ${job.error}` : null);
+}
+
+async function followJob() {
+  if (!experimentJob || experimentJob.state !== "running") return;
+  try {
+    showJob(await getJson(`/api/experiments/jobs/${experimentJob.id}`));
+  } catch (err) {
+    showError("experiment-error", `experiment: ${err.message}`);
+  } finally {
+    if (experimentJob && experimentJob.state === "running") window.setTimeout(followJob, EXPERIMENTS_POLL_MS);
+  }
+}
+
+$("experiment-run").addEventListener("click", async () => {
+  const name = $("experiment-name").value;
+  const overrides = $("experiment-set").value.split(/[\s;]+/).filter(Boolean);
+  try {
+    const job = await answerOf(await fetch(`/api/experiments/${encodeURIComponent(name)}`, {
+      method: "POST",
+      headers: { "content-type": "application/json" },
+      body: JSON.stringify({ set: overrides }),
+    }));
+    showJob(job);
+    followJob();
+  } catch (err) {
+    showError("experiment-error", `not started: ${err.message}`);
+  }
+});
+
+$("experiment-cancel").addEventListener("click", async () => {
+  if (!experimentJob) return;
+  try {
+    showJob(await answerOf(await fetch(`/api/experiments/jobs/${experimentJob.id}`, { method: "DELETE" })));
+  } catch (err) {
+    showError("experiment-error", `cancel failed: ${err.message}`);
+  }
+});
+
+loadExperiments();

@@ -1,0 +1,116 @@
+"""What the operator sees in viser: the goal ghost, the payload sphere, the trail and the live charts.
+
+The scene runs against a real viser server on a free port (no browser: the scene
+handles are what viser sends); the charts' data are pure functions of a history.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import viser
+
+import plant
+from console.arm_scene import TRAIL_SEGMENTS, ArmScene, payload_radius_m
+from console.live_plots import angle_data, angle_series, gain_marker_values, pressure_data, pressure_series
+from console.runtime import History, Runtime
+from console.viewer import load_urdf
+
+
+def test_a_payload_is_drawn_as_a_steel_ball_of_its_mass() -> None:
+    r = payload_radius_m(3 * plant.LB_KG)
+    assert r == pytest.approx(0.0346, abs=5e-4)  # 3 lb of steel
+    assert 4 / 3 * np.pi * r**3 * 7850.0 == pytest.approx(3 * plant.LB_KG)
+    assert payload_radius_m(0.0) == 0.0
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[viser.ViserServer]:
+    srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield srv
+    srv.stop()
+
+
+def kl_scene(server: viser.ViserServer) -> ArmScene:
+    info = Runtime("king-louie", warm_up=False).info
+    return ArmScene(server, load_urdf(info.urdf_path), info)
+
+
+def test_the_ghost_follows_the_goal_and_the_payload_sits_at_the_hand(server) -> None:
+    scene = kl_scene(server)
+    try:
+        q = np.deg2rad([0.0, 30.0, 20.0, 0.0])
+        goal = np.deg2rad([10.0, 60.0, 0.0, 0.0])
+        scene.update(q, goal, 0.0, now_s=0.0, force=True)
+        hand_at_q = scene.end_effector_m.copy()
+        assert scene._payload is None
+        # the ghost moved the shared URDF to the goal, but the arm's end effector was read before
+        scene.update(q, goal, 3 * plant.LB_KG, now_s=1.0)
+        assert scene._payload is not None
+        np.testing.assert_allclose(scene._payload.position, hand_at_q, atol=1e-6)
+        assert scene._payload.radius == pytest.approx(payload_radius_m(3 * plant.LB_KG))
+        # moving the arm moves the hand and the payload with it
+        scene.update(np.deg2rad([0.0, 60.0, 20.0, 0.0]), goal, 3 * plant.LB_KG, now_s=2.0)
+        assert np.linalg.norm(scene.end_effector_m - hand_at_q) > 0.05
+        np.testing.assert_allclose(scene._payload.position, scene.end_effector_m, atol=1e-6)
+        # released: the sphere goes
+        scene.update(np.deg2rad([0.0, 60.0, 20.0, 0.0]), goal, 0.0, now_s=3.0)
+        assert scene._payload is None
+    finally:
+        scene.remove()
+
+
+def test_the_trail_keeps_a_fixed_number_of_segments_ending_at_the_hand(server) -> None:
+    scene = kl_scene(server)
+    try:
+        for k in range(TRAIL_SEGMENTS + 40):
+            q = np.deg2rad([0.0, 10.0 + 0.5 * k, 20.0, 0.0])
+            scene.update(q, q, 0.0, now_s=float(k))
+        segments = np.asarray(scene._trail.points)
+        assert segments.shape == (TRAIL_SEGMENTS, 2, 3)
+        np.testing.assert_allclose(segments[-1, 1], scene.end_effector_m, atol=1e-5)
+        # consecutive segments join up
+        np.testing.assert_allclose(segments[1:, 0], segments[:-1, 1], atol=1e-6)
+        scene.clear_trail()
+        assert scene._trail is None
+    finally:
+        scene.remove()
+
+
+def history(n: int = 50, n_joints: int = 2, n_inputs: int = 4) -> History:
+    t = np.arange(n) * 0.01
+    q = np.tile(np.deg2rad([10.0, -5.0]), (n, 1))
+    return History(t, q, q + 0.1, np.full(n, 120.0), q, np.full((n, n_inputs), 35.0), np.full((n, n_inputs), 40.0))
+
+
+def test_gain_changes_show_as_markers_at_their_times_and_only_inside_the_window() -> None:
+    h = history()
+    data = angle_data(h, gain_change_times_s=[0.104, 5.0])
+    assert len(data) == len(angle_series(2))
+    markers = data[-1]
+    assert np.count_nonzero(np.isfinite(markers)) == 1  # 5 s is outside the window
+    assert h.t_s[np.flatnonzero(np.isfinite(markers))[0]] == pytest.approx(0.10)
+    # the marker sits above everything plotted
+    assert markers[np.isfinite(markers)][0] > max(np.max(d) for d in data[1:-1])
+    assert np.all(np.isnan(gain_marker_values(h.t_s, [], 1.0)))
+
+
+def test_the_pressure_chart_has_a_measured_and_a_commanded_line_per_chamber() -> None:
+    info = Runtime("king-louie", warm_up=False).info
+    h = history(n_joints=4, n_inputs=info.n_inputs)
+    h = History(h.t_s, np.zeros((50, 4)), np.zeros((50, 4)), h.step_time_us, np.zeros((50, 4)),
+                h.pressure_kpa, h.u)
+    data = pressure_data(h, info)
+    series = pressure_series(info)
+    assert len(data) == len(series) == 1 + 2 * info.n_inputs
+    assert series[1]["label"] == "J1+ p" and series[5]["label"] == "J1- p"
+    np.testing.assert_allclose(data[1], 35.0)  # measured
+    np.testing.assert_allclose(data[-1], 40.0)  # commanded
+    baxter = Runtime("baxter", warm_up=False).info
+    hb = History(h.t_s, np.zeros((50, 7)), np.zeros((50, 7)), h.step_time_us, np.zeros((50, 7)),
+                 np.zeros((50, 0)), np.full((50, 7), np.pi / 2))
+    data = pressure_data(hb, baxter)
+    assert len(data) == len(pressure_series(baxter)) == 8
+    np.testing.assert_allclose(data[1], 90.0)  # q_des in deg
