@@ -27,13 +27,14 @@ from plant.interface import InputKind, PlantInfo
 from console.runtime import History
 
 __all__ = [
-    "PLOT_COLORS", "PLOT_WINDOW_S", "GOAL_DASH", "REF_DASH",
+    "PLOT_COLORS", "PLOT_WINDOW_S", "MAX_POINTS", "GOAL_DASH", "REF_DASH",
     "window", "angle_series", "angle_data", "step_series", "step_data", "pressure_series", "pressure_data",
     "gain_marker_values",
 ]
 
 PLOT_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf")
 PLOT_WINDOW_S = 10.0
+MAX_POINTS = 400  # per series and chart: a chart 400 px wide shows no more; fewer to send
 GOAL_DASH = (6.0, 4.0)
 REF_DASH = (2.0, 3.0)
 _MARKER = "#000000"
@@ -44,13 +45,17 @@ def _color(i: int) -> str:
 
 
 def window(history: History) -> tuple[np.ndarray, np.ndarray]:
-    """Times and indices of the last :data:`PLOT_WINDOW_S` of ``history`` (at least two points,
-    repeated if need be: uPlot wants two). No samples: two times and no indices."""
+    """Times and indices of the last :data:`PLOT_WINDOW_S` of ``history``, at most
+    :data:`MAX_POINTS` of them (every k-th sample, the newest kept), at least two (repeated if
+    need be: uPlot wants two). No samples: two times and no indices."""
     t_s = history.t_s
     if len(t_s) >= 2:
         keep = np.flatnonzero(t_s >= t_s[-1] - PLOT_WINDOW_S)
     else:
         keep = np.arange(len(t_s))
+    if len(keep) > MAX_POINTS:
+        stride = -(-len(keep) // MAX_POINTS)
+        keep = keep[::-1][::stride][::-1]
     if len(keep) == 0:
         return np.array([0.0, 1e-3]), np.array([], int)
     if len(keep) < 2:
@@ -152,7 +157,8 @@ def pressure_data(history: History, info: PlantInfo) -> tuple[np.ndarray, ...]:
         columns = (info.n_inputs * 2 if pneumatic else info.n_inputs)
         return (t_s, *([np.zeros(n_rows)] * columns))
     u = history.u[keep] if pneumatic else np.rad2deg(history.u[keep])
-    measured = (history.pressure_kpa[keep][:, k] for k in range(info.n_inputs)) if pneumatic else ()
+    p = history.pressure_kpa[keep]
+    measured = tuple(p[:, k] for k in range(info.n_inputs)) if pneumatic else ()
     return (t_s, *measured, *(u[:, k] for k in range(info.n_inputs)))
 
 

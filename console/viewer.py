@@ -108,6 +108,9 @@ PAYLOAD_BUTTONS_LB = ("0", "1", "2", "3")
 _RELEASE_S = 0.3
 # theta plots refresh at most this often, s (the history holds a sample per 0.1 s).
 _THETA_PLOT_PERIOD_S = 0.5
+# The live charts are redrawn at most this often, s (each redraw sends every series' window;
+# the status lines and sliders refresh at the GUI rate).
+_CHART_PERIOD_S = 0.25
 # The saved theta files are listed again at most this often, s.
 _THETA_FILES_PERIOD_S = 2.0
 _NO_THETA_FILE = "(none saved)"
@@ -227,6 +230,7 @@ class _PlantView:
     gain_change_times_s: list[float] = field(default_factory=list)  # sim times, for the plot markers
     shown_gains: tuple[object, object] | None = None  # (weights, adaptive gains) last seen
     last_t_s: float = -math.inf  # sim time of the last refresh (a reset goes back)
+    next_plots_s: float = 0.0  # when the charts are redrawn next (monotonic s)
     last_goal_status: str = ""
 
 
@@ -287,7 +291,7 @@ def _adaptive_gain_value(gains: AdaptiveGains, key: tuple[str, int, int]) -> flo
 
 def _on_step(value: float, lo: float, hi: float, step: float) -> float:
     """``value`` rounded to a multiple of ``step`` and clipped to ``lo .. hi`` (what a slider can show)."""
-    return float(np.clip(round(value / step) * step, lo, hi))
+    return min(max(round(value / step) * step, lo), hi)  # plain floats: called for every slider, 10 Hz
 
 
 class _UserTouches:
@@ -1262,9 +1266,10 @@ class Viewer:
         view = self._view
         if view is None or view.serial != snap.plant_serial:
             return
-        history = self._runtime.history()
-        if history.q_rad.shape[1:] == (view.info.n_joints,):
-            self._note_gain_changes(view, snap.measurement.t_s)
+        self._note_gain_changes(view, snap.measurement.t_s)
+        history = self._runtime.history() if time.monotonic() >= view.next_plots_s else None
+        if history is not None and history.q_rad.shape[1:] == (view.info.n_joints,):
+            view.next_plots_s = time.monotonic() + _CHART_PERIOD_S
             if view.plot is not None:
                 view.plot.data = live_plots.angle_data(history, view.gain_change_times_s)
             if view.pressure_plot is not None:

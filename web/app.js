@@ -175,14 +175,26 @@ function showController(ctl) {
   fault.textContent = ctl.last_fault ? `last fault: ${ctl.last_fault}` : "";
 }
 
+// The deadline accounting (GET /api/loop): the share of ticks whose command was written within one
+// control period of its due time since the statistics were reset, the period jitter's p99 over the
+// last 5 s and the worst latency kept.
+function showLoop(loop) {
+  $("deadlines-met").textContent =
+    typeof loop.deadlines_met === "number" ? `${(100 * loop.deadlines_met).toFixed(2)} %` : "\u2013";
+  $("jitter-p99").textContent = fmt(loop.jitter && loop.jitter.p99_us, 0);
+  $("worst-latency").textContent = loop.worst && loop.worst.length ? fmt(loop.worst[0].latency_us, 0) : "\u2013";
+}
+
 async function poll() {
   try {
-    const [health, state, ctl, estop] = await Promise.all([
+    const [health, state, ctl, estop, loop] = await Promise.all([
       getJson("/api/health"),
       getJson("/api/state"),
       getJson("/api/controller"),
       getJson("/api/estop"),
+      getJson("/api/loop"),
     ]);
+    showLoop(loop);
     showEstop(estop);
     showViser(health.viser_url);
     await loadJointNames(state.plant);
