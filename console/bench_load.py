@@ -148,6 +148,8 @@ class _Server:
         self.base_url = f"http://127.0.0.1:{self.port}"
         self._cfg = cfg
         self._log = tempfile.NamedTemporaryFile("w+", prefix="softarm-bench-load-", suffix=".log", delete=False)
+        # the server records as a real console does, into a folder of its own (removed afterwards)
+        self._recordings = tempfile.TemporaryDirectory(prefix="softarm-bench-load-recordings-")
         self._proc: subprocess.Popen | None = None
 
     def __enter__(self) -> _Server:
@@ -157,7 +159,7 @@ class _Server:
         cmd = [
             sys.executable, "-m", "console.cli", "serve", "--plant", self._cfg.plant,
             "--controller", self._cfg.controller, "--host", "127.0.0.1", "--port", str(self.port),
-            "--viser-port", str(self.viser_port),
+            "--viser-port", str(self.viser_port), "--recordings-dir", self._recordings.name,
         ]
         self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + _START_TIMEOUT_S
@@ -198,6 +200,7 @@ class _Server:
                 proc.wait(timeout=10.0)
         self._log.close()
         Path(self._log.name).unlink(missing_ok=True)
+        self._recordings.cleanup()
 
 
 def _get_loop(client: httpx.Client, histograms: bool = False) -> dict[str, Any]:

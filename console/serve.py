@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from types import FrameType
 
 import uvicorn
@@ -26,6 +27,7 @@ from console.access import check_serve_access
 from console.app import create_app
 from console.control import DEFAULT_MODE
 from console.presets import PresetStore
+from console.recorder import DEFAULT_RECORDINGS_DIR
 from console.runtime import Runtime
 from console.viewer import Viewer
 
@@ -106,7 +108,8 @@ def serve(
         stop_event: set it to stop (besides the signals); for embedding.
         token: the operator token that state-changing requests (REST API) and viser
             clients must give (:mod:`console.access`); required unless ``host`` is loopback.
-        recordings_dir: where each run's rerun recording goes (default ``recordings/``).
+        recordings_dir: where each run's rerun recording goes (default ``recordings/``), with the
+            theta files and presets in its ``theta`` and ``presets`` folders.
         record: record every run (:mod:`console.recorder`); False: nothing is written.
 
     Raises:
@@ -135,8 +138,11 @@ def serve(
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous_handlers[sig] = signal.signal(sig, on_signal)
-        runtime = Runtime(plant, controller=controller, recordings_dir=recordings_dir, record=record)
-        presets = PresetStore()
+        # theta files and presets live beside the recordings (recordings/theta, recordings/presets)
+        folder = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
+        runtime = Runtime(plant, controller=controller, recordings_dir=folder, theta_dir=folder / "theta",
+                          record=record)
+        presets = PresetStore(folder / "presets")
         runtime.start()
         viewer = Viewer(runtime, host=host, port=viser_port, token=token, presets=presets)
         viewer.start()

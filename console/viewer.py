@@ -68,7 +68,7 @@ import viser.uplot
 import yourdfpy
 
 import plant
-from plant.interface import InputKind, PlantInfo
+from plant.interface import Fault, InputKind, PlantInfo
 
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains
 from console import live_plots
@@ -108,6 +108,10 @@ PAYLOAD_BUTTONS_LB = ("0", "1", "2", "3")
 _RELEASE_S = 0.3
 # theta plots refresh at most this often, s (the history holds a sample per 0.1 s).
 _THETA_PLOT_PERIOD_S = 0.5
+# Fault notifications: at most one of each kind this often, s; and the plant faults worth one
+# (clamped commands and saturated chambers are normal under MPC's bounds).
+_NOTICE_PERIOD_S = 5.0
+_NOTIFIED_PLANT_FAULTS = (Fault.REJECTED_COMMAND, Fault.STALE_SENSOR, Fault.SENSOR_NAN)
 # The live charts are redrawn at most this often, s (each redraw sends every series' window;
 # the status lines and sliders refresh at the GUI rate).
 _CHART_PERIOD_S = 0.25
@@ -231,6 +235,8 @@ class _PlantView:
     shown_gains: tuple[object, object] | None = None  # (weights, adaptive gains) last seen
     last_t_s: float = -math.inf  # sim time of the last refresh (a reset goes back)
     next_plots_s: float = 0.0  # when the charts are redrawn next (monotonic s)
+    seen_faults: tuple[str, int, int, int] | None = None  # (mode, controller faults, solver failures, estop)
+    next_notice_s: dict[str, float] = field(default_factory=dict)  # per kind of notice: not before (monotonic)
     last_goal_status: str = ""
 
 
@@ -1302,10 +1308,40 @@ class Viewer:
             self._update_goal_widgets(view, view.goal, snap.measurement.t_s)
         if view.adaptation is not None:
             self._update_adaptation(view, view.adaptation, snap)
+        self._notify_faults(view, snap)
         self._sync_sliders(view, snap, closed=mode != OPEN_LOOP or snap.estop)
         self._apply_gain_edits(view)
         self._sync_gains(view)
         self._refresh_presets()
+
+    def _notify_faults(self, view: _PlantView, snap: Snapshot) -> None:
+        """Tell every client of new controller faults, solver failures (fallbacks to the previous
+        plan), sensor or command faults of the plant and an engaged e-stop, as notifications; at
+        most one of each kind per ``_NOTICE_PERIOD_S``, counting what happened meanwhile."""
+        control = snap.control
+        seen = (control.mode, control.faults, control.solver_failures, int(snap.estop))
+        previous, view.seen_faults = view.seen_faults, seen
+        notices: list[tuple[str, str, str]] = []
+        if previous is not None and previous[0] == seen[0]:  # counters restart with a mode
+            if seen[1] > previous[1]:
+                notices.append(("fault", "Controller fault",
+                                f"{seen[1] - previous[1]} new; last: {control.last_fault or '?'} (safe command written)"))
+            if seen[2] > previous[2]:
+                notices.append(("solver", "Solver failure",
+                                f"{seen[2] - previous[2]} QP solve(s) fell back to the previous plan"))
+        if previous is not None and seen[3] and not previous[3]:
+            notices.append(("estop", "EMERGENCY STOP engaged", "the plant is held in its safe state until cleared"))
+        plant_faults = [f.name for f in _NOTIFIED_PLANT_FAULTS if f in snap.faults]
+        if plant_faults:
+            notices.append(("plant", "Plant fault", ", ".join(str(name) for name in plant_faults)))
+        now = time.monotonic()
+        for kind, title, body in notices:
+            if now < view.next_notice_s.get(kind, 0.0):
+                continue
+            view.next_notice_s[kind] = now + _NOTICE_PERIOD_S
+            logger.warning("%s: %s", title, body)
+            for client in self._clients():
+                client.add_notification(title, body, auto_close_seconds=6.0, color="red")
 
     def _note_gain_changes(self, view: _PlantView, t_s: float) -> None:
         """Remember the sim time at which the MPC weights or the adaptive gains changed (from any

@@ -114,3 +114,36 @@ def test_the_pressure_chart_has_a_measured_and_a_commanded_line_per_chamber() ->
     data = pressure_data(hb, baxter)
     assert len(data) == len(pressure_series(baxter)) == 8
     np.testing.assert_allclose(data[1], 90.0)  # q_des in deg
+
+
+def test_controller_faults_and_the_estop_reach_every_client_as_notifications() -> None:
+    """The viewer tells its clients of new controller faults (and the e-stop), once per kind
+    within the notice period, with what went wrong."""
+    import time
+
+    from conftest import wait_until
+    from console.viewer import Viewer
+    from test_console_control import faulty_factory
+
+    _built, factory = faulty_factory(lambda k: np.array([100.0, 20.0]), every=3)
+    notices: list[tuple[str, str]] = []
+
+    class Client:
+        def add_notification(self, title: str, body: str, **_kw) -> None:
+            notices.append((title, body))
+
+    with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
+        viewer = Viewer(rt, port=0)
+        viewer._clients = lambda: [Client(), Client()]
+        viewer.start()
+        try:
+            wait_until(lambda: any(t == "Controller fault" for t, _ in notices), "a fault notice", timeout_s=30)
+            faults = [body for title, body in notices if title == "Controller fault"]
+            assert len(faults) == 2  # one per client, not one per fault (the loop faults every 3rd tick)
+            assert "solver exploded" in faults[0]
+            time.sleep(1.0)
+            assert len([t for t, _ in notices if t == "Controller fault"]) == 2  # rate-limited
+            rt.engage_estop("test")
+            wait_until(lambda: any(t == "EMERGENCY STOP engaged" for t, _ in notices), "the e-stop notice")
+        finally:
+            viewer.stop()
