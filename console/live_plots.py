@@ -7,7 +7,8 @@ clocks), so what an operator sees is testable:
   q_ref (dotted) per joint in deg, and gain changes as markers along the top
   of the chart at the sim times they took effect;
 - :func:`step_series` / :func:`step_data`: the controller's longest step per
-  history sample against the control period, us;
+  history sample against the control period, us, and the control rate
+  achieved, Hz (the loop rate);
 - :func:`pressure_series` / :func:`pressure_data`: measured chamber pressures
   (solid) and the commanded pressures (dashed) per input, kPa, on the
   pneumatic arms; Baxter's q_des commands, deg.
@@ -28,8 +29,8 @@ from console.runtime import History
 
 __all__ = [
     "PLOT_COLORS", "PLOT_WINDOW_S", "MAX_POINTS", "GOAL_DASH", "REF_DASH",
-    "window", "angle_series", "angle_data", "step_series", "step_data", "pressure_series", "pressure_data",
-    "gain_marker_values",
+    "window", "angle_series", "angle_data", "step_series", "step_axes", "step_data", "pressure_series", "pressure_data",
+    "gain_marker_values", "angle_scales",
 ]
 
 PLOT_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#17becf")
@@ -38,6 +39,8 @@ MAX_POINTS = 400  # per series and chart: a chart 400 px wide shows no more; few
 GOAL_DASH = (6.0, 4.0)
 REF_DASH = (2.0, 3.0)
 _MARKER = "#000000"
+_MARKER_SCALE = "marker"
+_MARKER_Y = 0.96  # markers along the top of the chart
 
 
 def _color(i: int) -> str:
@@ -76,15 +79,21 @@ def angle_series(n_joints: int) -> tuple[viser.uplot.Series, ...]:
     series += [viser.uplot.Series(label=f"J{i + 1} q_ref", stroke=_color(i), width=1, dash=REF_DASH)
                for i in range(n_joints)]
     series.append(viser.uplot.Series(
-        label="gain change", stroke=_MARKER, width=0, spanGaps=False,
+        label="gain change", stroke=_MARKER, width=0, spanGaps=False, scale=_MARKER_SCALE,
         points=viser.uplot.Series_Points(show=True, size=9, fill=_MARKER, stroke=_MARKER),
     ))
     return tuple(series)
 
 
-def gain_marker_values(t_s: np.ndarray, event_times_s: Sequence[float], top: float) -> np.ndarray:
-    """The marker series: ``top`` at the sample nearest each gain change inside the window, NaN
-    (no point) elsewhere."""
+def angle_scales() -> dict[str, viser.uplot.Scale]:
+    """The angle chart's scales: the markers on a fixed 0..1 scale of their own, so that their
+    NaN (no marker) samples never enter the angles' auto range (uPlot takes null, not NaN, as a gap)."""
+    return {**_axes(), _MARKER_SCALE: viser.uplot.Scale(auto=False, range=(0.0, 1.0))}
+
+
+def gain_marker_values(t_s: np.ndarray, event_times_s: Sequence[float], top: float = _MARKER_Y) -> np.ndarray:
+    """The marker series: ``top`` (near the top of the marker scale) at the sample nearest each
+    gain change inside the window, NaN (no point) elsewhere."""
     values = np.full(len(t_s), np.nan)
     if len(t_s) == 0:
         return values
@@ -104,26 +113,39 @@ def angle_data(history: History, gain_change_times_s: Sequence[float] = ()) -> t
     q_deg = np.rad2deg(history.q_rad[keep])
     goal_deg = np.rad2deg(history.q_goal_rad[keep])
     ref_deg = np.rad2deg(history.q_ref_rad[keep])
-    finite = np.concatenate([q_deg.ravel(), goal_deg.ravel()])
-    finite = finite[np.isfinite(finite)]
-    top = float(finite.max()) + 2.0 if finite.size else 0.0
     return (t_s, *(q_deg[:, j] for j in range(n)), *(goal_deg[:, j] for j in range(n)),
-            *(ref_deg[:, j] for j in range(n)), gain_marker_values(t_s, gain_change_times_s, top))
+            *(ref_deg[:, j] for j in range(n)), gain_marker_values(t_s, gain_change_times_s))
 
 
 def step_series() -> tuple[viser.uplot.Series, ...]:
+    """t, the controller's step and the control period (us, left axis), and the control rate
+    achieved (Hz, right axis)."""
     return (
         viser.uplot.Series(label="t (s)"),
         viser.uplot.Series(label="step (us)", stroke="#444444", width=1.5),
         viser.uplot.Series(label="period (us)", stroke="#d62728", width=1, dash=GOAL_DASH),
+        viser.uplot.Series(label="control rate (Hz)", stroke="#2ca02c", width=1.5, scale="hz"),
     )
 
 
-def step_data(history: History, rate_hz: float) -> tuple[np.ndarray, ...]:
-    """t, the longest step per sample and the control period, in us."""
+def step_axes() -> tuple[dict[str, viser.uplot.Scale], tuple[viser.uplot.Axis, ...]]:
+    """The step chart's scales and axes: us on the left, Hz on the right."""
+    scales = {**_axes(), "hz": viser.uplot.Scale(auto=True)}
+    axes = (viser.uplot.Axis(), viser.uplot.Axis(label="us"),
+            viser.uplot.Axis(scale="hz", side=1, label="Hz", grid=viser.uplot.Axis_Grid(show=False)))
+    return scales, axes
+
+
+def step_data(
+    history: History, rate_hz: float, rate_samples: tuple[Sequence[float], Sequence[float]] = ((), ())
+) -> tuple[np.ndarray, ...]:
+    """t, the longest step per sample and the control period, in us, and the control rate
+    achieved: ``rate_samples`` (sim times, Hz) interpolated at the chart's times (NaN without)."""
     t_s, keep = window(history)
     step_us = history.step_time_us[keep] if len(keep) else np.zeros(2)
-    return t_s, step_us, np.full(len(t_s), 1e6 / rate_hz)
+    t_rate, hz = np.asarray(rate_samples[0], dtype=float), np.asarray(rate_samples[1], dtype=float)
+    rate = np.interp(t_s, t_rate, hz) if t_rate.size else np.full(len(t_s), np.nan)
+    return t_s, step_us, np.full(len(t_s), 1e6 / rate_hz), rate
 
 
 def _input_label(info: PlantInfo, k: int) -> str:
@@ -163,8 +185,9 @@ def pressure_data(history: History, info: PlantInfo) -> tuple[np.ndarray, ...]:
 
 
 def chart(server_gui, data: tuple[np.ndarray, ...], series: tuple[viser.uplot.Series, ...], title: str,
-          aspect: float) -> viser.GuiUplotHandle:
-    """One live chart with the console's axes and legend."""
+          aspect: float, scales: dict | None = None, axes: tuple | None = None) -> viser.GuiUplotHandle:
+    """One live chart with the console's axes (or ``scales`` and ``axes``) and legend."""
     return server_gui.add_uplot(
-        data=data, series=series, title=title, scales=_axes(), legend=viser.uplot.Legend(show=True), aspect=aspect,
+        data=data, series=series, title=title, scales=scales or _axes(), axes=axes,
+        legend=viser.uplot.Legend(show=True), aspect=aspect,
     )

@@ -54,6 +54,7 @@ part of the GUI and loads its URDF.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import threading
@@ -235,6 +236,7 @@ class _PlantView:
     shown_gains: tuple[object, object] | None = None  # (weights, adaptive gains) last seen
     last_t_s: float = -math.inf  # sim time of the last refresh (a reset goes back)
     next_plots_s: float = 0.0  # when the charts are redrawn next (monotonic s)
+    rate_samples: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))  # (t_s, Hz)
     seen_faults: tuple[str, int, int, int] | None = None  # (mode, controller faults, solver failures, estop)
     next_notice_s: dict[str, float] = field(default_factory=dict)  # per kind of notice: not before (monotonic)
     last_goal_status: str = ""
@@ -1057,15 +1059,17 @@ class Viewer:
         view.plot = live_plots.chart(
             server.gui, live_plots.angle_data(history), live_plots.angle_series(info.n_joints),
             "Joint angles q, goals and q_ref (deg; q_ref = goal without adaptation; dots: gain changes)", 1.4,
+            live_plots.angle_scales(),
         )
         pneumatic = info.input_kind == InputKind.PRESSURE
         view.pressure_plot = live_plots.chart(
             server.gui, live_plots.pressure_data(history, info), live_plots.pressure_series(info),
             "Chamber pressures (solid) and commands (dashed), kPa" if pneumatic else "Commanded q_des (deg)", 1.8,
         )
+        scales, axes = live_plots.step_axes()
         view.step_plot = live_plots.chart(
             server.gui, live_plots.step_data(history, snap.control.rate_hz), live_plots.step_series(),
-            "Controller step time (us, longest per 10 ms)", 2.2,
+            "Controller step time (us, longest per 10 ms) and control rate (Hz)", 2.2, scales, axes,
         )
 
     def _remove_plant_view(self) -> None:
@@ -1273,6 +1277,8 @@ class Viewer:
         if view is None or view.serial != snap.plant_serial:
             return
         self._note_gain_changes(view, snap.measurement.t_s)
+        if not view.rate_samples or snap.measurement.t_s > view.rate_samples[-1][0]:  # paused: t stands still
+            view.rate_samples.append((snap.measurement.t_s, snap.control.control_rate_hz))
         history = self._runtime.history() if time.monotonic() >= view.next_plots_s else None
         if history is not None and history.q_rad.shape[1:] == (view.info.n_joints,):
             view.next_plots_s = time.monotonic() + _CHART_PERIOD_S
@@ -1281,7 +1287,8 @@ class Viewer:
             if view.pressure_plot is not None:
                 view.pressure_plot.data = live_plots.pressure_data(history, view.info)
             if view.step_plot is not None:
-                view.step_plot.data = live_plots.step_data(history, snap.control.rate_hz)
+                view.step_plot.data = live_plots.step_data(
+                    history, snap.control.rate_hz, tuple(zip(*view.rate_samples)) or ((), ()))
         if self._status is not None:
             stats = snap.stats
             self._status.content = (
@@ -1348,6 +1355,7 @@ class Viewer:
         source: a slider let go, the REST API, a preset), for the angle chart's markers."""
         if t_s < view.last_t_s:  # a reset: earlier markers belong to another run
             view.gain_change_times_s.clear()
+            view.rate_samples.clear()
             view.scene.clear_trail()
         view.last_t_s = t_s
         try:

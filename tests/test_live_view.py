@@ -92,8 +92,13 @@ def test_gain_changes_show_as_markers_at_their_times_and_only_inside_the_window(
     markers = data[-1]
     assert np.count_nonzero(np.isfinite(markers)) == 1  # 5 s is outside the window
     assert h.t_s[np.flatnonzero(np.isfinite(markers))[0]] == pytest.approx(0.10)
-    # the marker sits above everything plotted
-    assert markers[np.isfinite(markers)][0] > max(np.max(d) for d in data[1:-1])
+    # the marker sits along the top of a fixed scale of its own: its NaN gaps never reach the
+    # angles' auto range (uPlot takes null, not NaN, as a gap: NaN there blanks the chart)
+    from console.live_plots import angle_scales
+
+    assert markers[np.isfinite(markers)][0] == pytest.approx(0.96)
+    assert angle_series(2)[-1]["scale"] == "marker" and angle_scales()["marker"]["range"] == (0.0, 1.0)
+    assert all(np.all(np.isfinite(d)) for d in data[:-1])
     assert np.all(np.isnan(gain_marker_values(h.t_s, [], 1.0)))
 
 
@@ -147,3 +152,16 @@ def test_controller_faults_and_the_estop_reach_every_client_as_notifications() -
             wait_until(lambda: any(t == "EMERGENCY STOP engaged" for t, _ in notices), "the e-stop notice")
         finally:
             viewer.stop()
+
+
+def test_the_step_chart_shows_the_control_rate_achieved_at_the_charts_times() -> None:
+    from console.live_plots import step_data, step_series
+
+    h = history()
+    t, step_us, period_us, rate = step_data(h, 300.0, ((0.0, 0.49), (300.0, 250.0)))
+    assert len(step_series()) == 4 and step_series()[3]["scale"] == "hz"
+    np.testing.assert_allclose(period_us, 1e6 / 300.0)
+    np.testing.assert_allclose(step_us, 120.0)
+    assert rate[0] == pytest.approx(300.0) and rate[-1] == pytest.approx(250.0)
+    assert np.all(np.diff(rate) <= 0)  # interpolated between the samples
+    assert np.all(np.isnan(step_data(h, 300.0)[3]))  # no samples yet: nothing drawn
