@@ -29,7 +29,6 @@ import ctypes
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -43,6 +42,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
+from console.ports import free_port
 from console.recorder import RECORDING_NAME
 from console.recording import RecordingError, recording_metrics, recording_summary
 from console.safe_names import UnsafeNameError, safe_path
@@ -140,12 +140,6 @@ class RerunViewerError(RuntimeError):
     """rerun's web viewer could not be started."""
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child
     """In the child, before exec: get SIGTERM when the console's process dies (Linux)."""
     try:
@@ -203,9 +197,9 @@ class RerunWebViewer:
         """
         with self._lock:
             self._stop_locked()
-            web_port, grpc_port = _free_port(), _free_port()
+            web_port, grpc_port = free_port(), free_port()
             while grpc_port == web_port:
-                grpc_port = _free_port()
+                grpc_port = free_port()
             cmd = [*_rerun_command(), str(path), "--serve-web", "--bind", "127.0.0.1",
                    "--web-viewer-port", str(web_port), "--port", str(grpc_port), "--hide-welcome-screen"]
             # its own process group (stopped as a whole), dying with the console's process on Linux

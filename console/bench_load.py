@@ -41,7 +41,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -55,6 +54,7 @@ import httpx
 import numpy as np
 
 from console.deadline import HISTOGRAM_BIN_US, HISTOGRAM_BINS, histogram_spread
+from console.ports import free_port
 
 __all__ = ["LoadConfig", "run_load_bench", "format_load_bench", "DEADLINE_TARGET"]
 
@@ -117,12 +117,6 @@ class _Load:
     cpu_end_s: float | None = None
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class _Sleeper:
     """The reference sleeper (:data:`_SLEEPER`) in a subprocess for ``duration_s``."""
 
@@ -143,8 +137,8 @@ class _Server:
     """``softarm serve`` in a subprocess on free loopback ports; a context manager."""
 
     def __init__(self, cfg: LoadConfig) -> None:
-        self.port = _free_port()
-        self.viser_port = _free_port()
+        self.port = free_port()
+        self.viser_port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
         self._cfg = cfg
         self._log = tempfile.NamedTemporaryFile("w+", prefix="softarm-bench-load-", suffix=".log", delete=False)

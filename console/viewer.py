@@ -86,7 +86,7 @@ from console.control import (
 from console.access import VIEW_ONLY_MESSAGE, ClientTokens
 from console.goal import LiveGoal, append_pose, build_sine, build_steps, demo_scripts, parse_goal_text
 from console.presets import PresetStore, load_preset, reset_gains, save_preset
-from console.runtime import History, Runtime, Snapshot, ThetaHistory
+from console.runtime import Runtime, Snapshot, ThetaHistory
 
 __all__ = ["Viewer", "load_urdf", "PAYLOAD_BUTTONS_LB"]
 
@@ -300,6 +300,18 @@ def _adaptive_gain_value(gains: AdaptiveGains, key: tuple[str, int, int]) -> flo
 def _on_step(value: float, lo: float, hi: float, step: float) -> float:
     """``value`` rounded to a multiple of ``step`` and clipped to ``lo .. hi`` (what a slider can show)."""
     return min(max(round(value / step) * step, lo), hi)  # plain floats: called for every slider, 10 Hz
+
+
+def _take_released(pending: dict, lock: threading.Lock) -> dict | None:
+    """The slider edits waiting in ``pending`` (key -> (value, when moved)), taken out of it, once
+    none has moved for ``_RELEASE_S`` (the operator let go); None while one still moves."""
+    now = time.monotonic()
+    with lock:
+        if not pending or any(now - when < _RELEASE_S for _value, when in pending.values()):
+            return None
+        edits = dict(pending)
+        pending.clear()
+    return edits
 
 
 class _UserTouches:
@@ -733,11 +745,9 @@ class Viewer:
     def _apply_gain_edits(self, view: _PlantView) -> None:
         """Apply the weight sliders that have been let go (none moved for ``_RELEASE_S``), in one patch:
         a drag is one change of the controller (and one marker in the plots), not dozens."""
-        now = time.monotonic()
-        with self._gains_lock:
-            if not view.pending_gains or any(now - when < _RELEASE_S for _v, when in view.pending_gains.values()):
-                return
-            edits, view.pending_gains = view.pending_gains, {}
+        edits = _take_released(view.pending_gains, self._gains_lock)
+        if edits is None:
+            return
         if self._runtime.snapshot().plant_serial != view.serial:  # sliders of a plant that is gone
             return
         weights = self._runtime.weights
@@ -871,11 +881,9 @@ class Viewer:
 
     def _apply_adaptive_edits(self, view: _PlantView, widgets: _AdaptationWidgets) -> None:
         """Apply the adaptive sliders that have been let go (none moved for ``_RELEASE_S``), in one patch."""
-        now = time.monotonic()
-        with self._adaptive_lock:
-            if not widgets.pending or any(now - when < _RELEASE_S for _value, when in widgets.pending.values()):
-                return
-            edits, widgets.pending = widgets.pending, {}
+        edits = _take_released(widgets.pending, self._adaptive_lock)
+        if edits is None:
+            return
         if self._runtime.snapshot().plant_serial != view.serial:  # sliders of a plant that is gone
             return
         gains = self._runtime.adaptive_gains

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from console.ports import free_port  # noqa: F401 - the tests take their free ports from here
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -33,6 +35,36 @@ def wait_until(predicate, what: str, timeout_s: float = 30.0, poll_s: float = 0.
     pytest.fail(f"timed out waiting for {what}")
 
 
+def wait_sim_s(rt, duration_s: float, timeout_s: float = 60.0) -> None:
+    """Wait until the runtime ``rt`` has simulated ``duration_s`` more seconds (a wall-clock
+    deadline of ``timeout_s``)."""
+    start = rt.sim_time_s()
+    wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
+
+
+class SlowController:
+    """A controller stand-in whose step sleeps ``step_s`` (longer than a control period: deadline
+    misses) and holds the input it was reset to."""
+
+    failures = 0
+
+    def __init__(self, step_s: float) -> None:
+        self.step_s = step_s
+        self.u = None
+
+    def reset(self, u_applied=None) -> None:
+        import numpy as np
+
+        self.u = np.array(u_applied)
+
+    def set_weights(self, weights) -> None:
+        pass
+
+    def step(self, x, q_goal_rad):
+        time.sleep(self.step_s)
+        return type("Out", (), {"u": self.u})()
+
+
 def assert_refused(response, *words: str) -> str:
     """422 with a readable string message that mentions every one of ``words``."""
     assert response.status_code == 422, response.text
@@ -41,13 +73,6 @@ def assert_refused(response, *words: str) -> str:
     for word in words:
         assert word.lower() in detail.lower(), f"{word!r} not in {detail!r}"
     return detail
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def port_is_free(port: int) -> bool:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import assert_refused, wait_until
+from conftest import assert_refused, wait_sim_s, wait_until
 
 from console.app import create_app
 from console.runtime import Runtime
@@ -27,10 +27,6 @@ JSON = {"content-type": "application/json"}
 # A deadband no tracking error reaches: the adaptive law then leaves theta exactly as it is.
 FROZEN = {"deadband_deg": 1e6}
 
-
-def wait_sim_s(rt: Runtime, duration_s: float, timeout_s: float = 60.0) -> None:
-    start = rt.sim_time_s()
-    wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
 
 
 def ticking(rt: Runtime, mode: str, ticks: int = 5) -> None:

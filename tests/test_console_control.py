@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import assert_refused, wait_until
+from conftest import SlowController, assert_refused, wait_sim_s, wait_until
 
 from console.app import create_app
 from console.control import GRUB_ONLY_MODES, ControlSpec, build_controller, control_modes
@@ -29,12 +29,6 @@ from plant.model import ArmModel
 from plant.simulator import SimulatedPlant
 
 JSON = {"content-type": "application/json"}
-
-
-def wait_sim_s(rt: Runtime, duration_s: float, timeout_s: float = 60.0) -> None:
-    """Wait until the simulation has advanced ``duration_s``."""
-    start = rt.sim_time_s()
-    wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
 
 
 @dataclass
@@ -433,22 +427,8 @@ def test_weights_are_swapped_in_between_steps_never_inside_one() -> None:
 
 
 def test_a_slow_controller_misses_deadlines_and_the_physics_goes_on() -> None:
-    class Slow:
-        """A controller whose step takes longer than the 3.3 ms control period."""
-
-        failures = 0
-
-        def reset(self, u_applied=None) -> None:
-            self.u = np.array(u_applied)
-
-        def set_weights(self, weights) -> None:
-            pass
-
-        def step(self, x, q_goal_rad):
-            time.sleep(0.006)
-            return type("Out", (), {"u": self.u})()
-
-    with Runtime("grub", controller_factory=lambda *args: Slow(), warm_up=False) as rt:
+    # a step of 6 ms, longer than the 3.3 ms control period
+    with Runtime("grub", controller_factory=lambda *args: SlowController(0.006), warm_up=False) as rt:
         stats = wait_until(lambda: (s := rt.snapshot().control).deadline_misses >= 5 and s, "deadline misses")
         assert stats.skipped_ticks >= 5
         assert stats.faults == 0

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_until
+from conftest import wait_sim_s, wait_until
 
 from console.app import create_app
 from console.control import EStopEngagedError
@@ -20,10 +20,6 @@ from console.runtime import Runtime
 
 KL_PERIOD_S = 1.0 / 300.0  # King Louie's control period
 
-
-def wait_sim_s(rt: Runtime, duration_s: float, timeout_s: float = 60.0) -> None:
-    start = rt.sim_time_s()
-    wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
 
 
 @pytest.fixture

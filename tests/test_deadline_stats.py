@@ -9,14 +9,13 @@ ends more than a period after it was due. Nothing here asserts how fast the mach
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_until
+from conftest import SlowController, wait_until
 
 from console.app import create_app
 from console.control import ClosedLoop
@@ -234,25 +233,10 @@ def test_reset_stats_starts_the_accounting_over() -> None:
 # -- the runtime and GET /api/loop ---------------------------------------------------------------------
 
 
-class _Slow:
-    """A real controller stand-in whose step sleeps twice the 3.3 ms control period."""
-
-    failures = 0
-
-    def reset(self, u_applied=None) -> None:
-        self.u = np.array(u_applied)
-
-    def set_weights(self, weights) -> None:
-        pass
-
-    def step(self, x, q_goal_rad):
-        time.sleep(2 * PERIOD_S)
-        return type("Out", (), {"u": self.u})()
-
-
 @pytest.fixture
 def slow_grub() -> Iterator[tuple[Runtime, TestClient]]:
-    with Runtime("grub", controller_factory=lambda *args: _Slow(), warm_up=False) as rt, \
+    slow = SlowController(2 * PERIOD_S)  # a step of twice the control period
+    with Runtime("grub", controller_factory=lambda *args: slow, warm_up=False) as rt, \
             TestClient(create_app(rt, None)) as client:
         yield rt, client
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_until
+from conftest import wait_sim_s, wait_until
 
 import plant
 from console.app import create_app
@@ -117,10 +117,6 @@ def test_the_shipped_demos_parse_for_their_plants_and_name_a_controller_they_hav
 
 # -- the live loop ---------------------------------------------------------------------
 
-
-def wait_sim_s(rt: Runtime, duration_s: float, timeout_s: float = 60.0) -> None:
-    start = rt.sim_time_s()
-    wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
 
 
 @pytest.fixture
