@@ -11,6 +11,8 @@ arguments and a handler)::
     softarm bench --load [--duration 60] [--baseline-s 20] [--json FILE]
     softarm recordings list [DIR]          (default DIR: recordings/)
     softarm recordings show FILE [--json]
+    softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
+                  [--seed N] [--max-rate HZ] [--ros-version 1|2] [--stats-every S]
 
 Heavy modules (numpy, viser, uvicorn) are imported inside the handlers, after
 :func:`main` has set the process environment (one BLAS thread: the loop's
@@ -380,6 +382,83 @@ def add_recordings_parser(subparsers: argparse._SubParsersAction) -> None:
     show.set_defaults(handler=_cmd_recordings_show)
 
 
+def _cmd_emulate_hardware(args: argparse.Namespace) -> int:
+    """Serve a robot's rosbridge topics over the simulator until Ctrl-C / SIGTERM."""
+    import signal
+    import threading
+
+    sys.setswitchinterval(0.001)  # the physics and the publishers share the GIL
+    from pathlib import Path
+
+    from plant.hardware.emulator import EmulatorError, HardwareEmulator, default_config_path, load_config
+
+    path = Path(args.config) if args.config else default_config_path(args.plant)
+    try:
+        config = load_config(path)
+        port = config.rosbridge.port if args.port is None else args.port
+        emulator = HardwareEmulator(args.plant, config, port=port, seed=args.seed,
+                                    max_publish_hz=args.max_rate, ros_version=args.ros_version)
+        emulator.start()
+    except (EmulatorError, OSError, ValueError) as err:
+        print(f"softarm emulate-hardware: {err}", file=sys.stderr, flush=True)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"softarm hardware emulator: {args.plant} ({path})", flush=True)
+    print(f"  rosbridge v2 on {emulator.url}", flush=True)
+    for name, topic in emulator.stats()["topics"].items():
+        print(f"  publishes {name} [{topic['type']}] at {topic['target_hz']:g} Hz "
+              f"(configured {topic['configured_hz']:g} Hz)", flush=True)
+    for name, type_ in emulator.topic_names().items():
+        if name not in emulator.stats()["topics"]:
+            print(f"  listens to {name} [{type_}]", flush=True)
+    print("Press Ctrl-C to stop.", flush=True)
+    try:
+        while not stop.wait(args.stats_every or None):
+            print(emulator.format_stats(), flush=True)
+    finally:
+        emulator.stop()
+    print(emulator.format_stats(), flush=True)
+    print("softarm hardware emulator stopped.", flush=True)
+    return 0
+
+
+def add_emulate_hardware_parser(subparsers: argparse._SubParsersAction) -> None:
+    """``softarm emulate-hardware``: a robot's rosbridge server, backed by the simulator."""
+    p = subparsers.add_parser(
+        "emulate-hardware",
+        parents=[_common_options()],
+        help="serve a robot's ROS topics over rosbridge (WebSocket), backed by the simulator",
+        description="Stand in for a lab robot: simulate the plant in real time (1 kHz) and serve its sensor "
+        "and command topics over the rosbridge v2 protocol on 127.0.0.1, as named in its hardware file. "
+        "Faults are injected at run time by publishing JSON on /emulator/fault (std_msgs/String), e.g. "
+        '{"fault": "drop", "topic": "/vive/tracker_hand", "duration_s": 1.0}.',
+    )
+    p.add_argument("--plant", choices=PLANT_CHOICES, required=True, help="the robot to emulate")
+    p.add_argument(
+        "--port", type=int, default=None,
+        help="rosbridge port on 127.0.0.1 (default: the hardware file's rosbridge.port, 9090 if absent; 0: any free)",
+    )
+    p.add_argument(
+        "--config", metavar="FILE.toml", default=None,
+        help="hardware file (default: plant/hardware/examples/<plant>.toml)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise (default: %(default)s)")
+    p.add_argument(
+        "--max-rate", type=float, default=500.0, metavar="HZ",  # plant.hardware.emulator.DEFAULT_MAX_PUBLISH_HZ
+        help="cap on every sensor topic's publish rate; the boards' 1 kHz is not quite sustained "
+        "in Python (default: %(default)s)",
+    )
+    p.add_argument("--ros-version", type=int, choices=(1, 2), default=1,
+                   help="header stamps as ROS 1 (secs, nsecs, seq) or ROS 2 (sec, nanosec) (default: %(default)s)")
+    p.add_argument(
+        "--stats-every", type=float, default=0.0, metavar="S",
+        help="print the achieved rates every S seconds (default: only on exit)",
+    )
+    p.set_defaults(handler=_cmd_emulate_hardware)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``softarm`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(
@@ -390,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_experiment_parser(subparsers)
     add_bench_parser(subparsers)
     add_recordings_parser(subparsers)
+    add_emulate_hardware_parser(subparsers)
     return parser
 
 
