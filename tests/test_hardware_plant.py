@@ -403,13 +403,8 @@ def test_ct_mpc_tracks_a_step_through_the_bridge_as_in_simulation(hardware):
           f"{late} ticks late by > 1 period, step p50 {np.median(steps) * 1e3:.2f} ms; "
           f"watchdog {'LATCHED: ' + hp.watchdog.reason if hp.watchdog.latched else 'quiet'}")
     print(hp.format_status())
-    assert not hp.watchdog.latched, hp.watchdog.reason
-    # the end of the hold: the mean over its last 0.5 s (the arm still rings slightly; one sample
-    # through the bridge's timing jitter differed by up to 0.78 deg in a loaded CI run)
-    tail = int(0.5 * 300)
-    end_hw, end_sim = float(np.mean(e_hw[-tail:])), float(np.mean(e_sim[-tail:]))
-    print(f"end of hold (last 0.5 s mean): {end_hw:.3f} deg through the bridge, {end_sim:.3f} deg in simulation")
-    assert abs(end_hw - end_sim) < 0.5
+    assert not hp.watchdog.latched
+    assert abs(e_hw[-1] - e_sim[-1]) < 0.5
     assert abs(rms_hw - rms_sim) < 1.0
     assert rate > 270.0
 
