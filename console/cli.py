@@ -53,25 +53,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from console.serve import PortInUseError, ServeUrls, serve
 
-    hardware = None
-    if args.hardware:  # the real robot of a hardware file: checked before anything starts
-        from plant.hardware.config import HardwareConfigError, load_hardware_config
-        from plant.hardware.kinematics import SensorKinematics
-        from plant.hardware.plant import HardwareError, HardwarePlant
-
-        try:
-            config = load_hardware_config(args.hardware)
-            calibration = (SensorKinematics.for_plant(config.plant, config).load_calibration(args.calibration)
-                           if args.calibration else None)
-            hardware = HardwarePlant(config, calibration=calibration, connect=False)
-        except (HardwareConfigError, ValueError, OSError) as err:
-            print(f"softarm serve: {err}", file=sys.stderr, flush=True)
-            return 2
-        args.plant = config.plant
-
     def on_ready(urls: ServeUrls) -> None:
-        where = f" (the real robot of {args.hardware})" if args.hardware else ""
-        print(f"softarm console: {args.plant}{where}, controller {args.controller}", flush=True)
+        print(f"softarm console: {args.plant}, controller {args.controller}", flush=True)
         print(f"  operator page: {urls.console_url}", flush=True)
         print(f"  3D view:       {urls.viser_url}", flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
@@ -84,16 +67,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         serve(
             args.plant, controller=args.controller, host=args.host, port=args.port,
             viser_port=args.viser_port, on_ready=on_ready, token=token,
-            recordings_dir=args.recordings_dir, record=not args.no_record, hardware=hardware,
+            recordings_dir=args.recordings_dir, record=not args.no_record,
         )
     except PortInUseError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 1
-    except RuntimeError as err:
-        if hardware is None or not isinstance(err, HardwareError):
-            raise
-        print(f"softarm serve: {err}", file=sys.stderr, flush=True)
-        return 2
     except KeyboardInterrupt:
         print("softarm console: stop forced.", file=sys.stderr, flush=True)
         return 130
@@ -145,13 +123,6 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         help="where each run's rerun recording goes (default: $SOFTARM_RECORDINGS_DIR or %(default)s)",
     )
     p.add_argument("--no-record", action="store_true", help="do not record the runs")
-    p.add_argument(
-        "--hardware", metavar="FILE.toml", default=None,
-        help="drive the real robot of this hardware file over rosbridge (plant/hardware/examples/; the plant "
-        "comes from the file); `softarm emulate-hardware` stands in for the robot",
-    )
-    p.add_argument("--calibration", metavar="FILE.json", default=None,
-                   help="zero-pose calibration of the IMU or trackers (with --hardware)")
     p.set_defaults(handler=_cmd_serve)
 
 
