@@ -17,14 +17,11 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 
 from console.control import adaptive_gains_dict, weights_dict
+from console.api_common import ErrorResponse
 from console.presets import Preset, PresetNotFoundError, PresetStore, load_preset, reset_gains, save_preset
 from console.runtime import Runtime
 
 __all__ = ["presets_router"]
-
-
-class _Error(BaseModel):
-    detail: str = Field(description="what was wrong, in words")
 
 
 class PresetInfo(BaseModel):
@@ -60,9 +57,9 @@ class GainsResetResponse(BaseModel):
     )
 
 
-_NAME_REFUSED = {422: {"model": _Error, "description": "not a plain name, or a preset that does not fit; "
+_NAME_REFUSED = {422: {"model": ErrorResponse, "description": "not a plain name, or a preset that does not fit; "
                        "nothing changed"}}
-_NO_PRESET = {404: {"model": _Error, "description": "no saved preset of that name"}}
+_NO_PRESET = {404: {"model": ErrorResponse, "description": "no saved preset of that name"}}
 
 
 def _response(preset: Preset) -> PresetResponse:

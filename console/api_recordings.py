@@ -42,6 +42,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
+from console.api_common import ErrorResponse
 from console.ports import free_port
 from console.recorder import RECORDING_NAME
 from console.recording import RecordingError, recording_metrics, recording_summary
@@ -52,10 +53,6 @@ __all__ = ["recordings_router", "RerunWebViewer", "RerunViewerError"]
 logger = logging.getLogger(__name__)
 
 _VIEWER_START_TIMEOUT_S = 30.0
-
-
-class ErrorResponse(BaseModel):
-    detail: str = Field(description="what was wrong, in words")
 
 
 class RecordingInfo(BaseModel):

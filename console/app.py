@@ -26,7 +26,6 @@ import math
 from importlib import resources
 from typing import Annotated, Any, Literal
 
-import numpy as np
 import swagger_ui_bundle
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
@@ -38,7 +37,6 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains
 from controllers.goals import GoalScript
 from plant import LB_KG
-from plant.interface import Fault
 
 from console.control import (
     AdaptiveInactiveError,
@@ -54,9 +52,10 @@ from console.access import install_operator_token
 from console.api_presets import presets_router
 from console.api_recordings import RerunWebViewer, recordings_router
 from console.presets import PresetStore
+from console.api_common import ErrorResponse, fault_names, finite_list
 from console.api_experiments import ExperimentJobs, experiments_router
 from console.api_run import run_router
-from console.runtime import EStopStatus, Runtime, Snapshot, ThetaFile, ThetaNotFoundError
+from console.runtime import EStopStatus, Runtime, ThetaFile, ThetaNotFoundError
 from console.telemetry import telemetry_router
 
 __all__ = ["create_app"]
@@ -66,12 +65,6 @@ logger = logging.getLogger(__name__)
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
 _WEB_MEDIA_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
-
-
-class ErrorResponse(BaseModel):
-    """What every refused request gets back."""
-
-    detail: str = Field(description="what was wrong, in words")
 
 
 class HealthResponse(BaseModel):
@@ -326,17 +319,8 @@ class GoalResponse(BaseModel):
     q_goal_rad: list[float] = Field(description="the goal now, rad")
 
 
-def _floats(values: np.ndarray) -> list[float | None]:
-    """A JSON-safe list: NaN/inf (a diverged state) become null."""
-    return [float(v) if math.isfinite(v) else None for v in np.asarray(values, dtype=float)]
-
-
 def _finite(value: float) -> float:
     return float(value) if math.isfinite(value) else 0.0
-
-
-def _fault_names(snap: Snapshot) -> list[str]:
-    return [str(f.name) for f in Fault if f in snap.faults]
 
 
 def _format_location(loc: tuple[Any, ...]) -> str:
@@ -477,20 +461,20 @@ def create_app(
         return StateResponse(
             plant=snap.plant,
             t_s=m.t_s,
-            q_rad=_floats(m.q_rad),
-            qd_rad_s=_floats(m.qd_rad_s),
-            p_plus_kpa=_floats(m.p_plus_kpa),
-            p_minus_kpa=_floats(m.p_minus_kpa),
-            u=_floats(snap.u),
+            q_rad=finite_list(m.q_rad),
+            qd_rad_s=finite_list(m.qd_rad_s),
+            p_plus_kpa=finite_list(m.p_plus_kpa),
+            p_minus_kpa=finite_list(m.p_minus_kpa),
+            u=finite_list(snap.u),
             payload_kg=snap.payload_kg,
-            faults=_fault_names(snap),
-            q_goal_rad=_floats(snap.q_goal_rad),
+            faults=fault_names(snap.faults),
+            q_goal_rad=finite_list(snap.q_goal_rad),
             controller=runtime.controller,
             step_time_us=snap.control.step_time_us,
             adaptive_law=None if snap.adaptive is None else snap.adaptive.law,
-            q_ref_rad=None if snap.adaptive is None else _floats(snap.adaptive.q_ref_rad),
-            omega_rad_s2=None if snap.adaptive is None else _floats(snap.adaptive.omega_rad_s2),
-            theta=None if snap.adaptive is None else [_floats(t) for t in snap.adaptive.theta_per_link()],
+            q_ref_rad=None if snap.adaptive is None else finite_list(snap.adaptive.q_ref_rad),
+            omega_rad_s2=None if snap.adaptive is None else finite_list(snap.adaptive.omega_rad_s2),
+            theta=None if snap.adaptive is None else [finite_list(t) for t in snap.adaptive.theta_per_link()],
             inertia_kg_m2=snap.inertia_kg_m2,
             estop=snap.estop,
         )

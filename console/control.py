@@ -656,6 +656,7 @@ class ClosedLoop:
         self._estimate_kg_m2: float | None = None  # an inertia estimator's estimate after its last tick
         self._sync_reference = True  # tell the adaptive controller whether the goal is a sine
         self._goal = LiveGoal.hold(np.zeros(info.n_joints))
+        self.last_q_goal: np.ndarray | None = None  # the goal of the last tick (the run recorder records it)
         self._events_done_t_s = -math.inf  # the goal's payload events up to this sim time have been taken
         self._needs_reset = True
         self._estopped = False  # loop thread: the e-stop holds the plant; no tick runs (console.runtime)
@@ -782,7 +783,7 @@ class ClosedLoop:
             stamps = list(self._tick_wall_s)
             times = list(self._step_times_s)
             since_s = self._mode_since_s
-            counts = (self._ticks, self._deadline_misses, self._skipped_ticks, self._solver_failures,
+            counts = (self._ticks, self._deadlines.misses, self._skipped_ticks, self._solver_failures,
                       self._faults, self._clamped)
             last_step_s, last_fault, mode = self._last_step_s, self._last_fault, self._active_mode
             tracker = self._deadlines
@@ -1163,9 +1164,7 @@ class ClosedLoop:
             if pending is None:
                 return False
             due_s, start_s, step_s, t_s, mode = pending
-            missed = self._deadlines.record(due_s, start_s, step_s, done_s, t_s, mode)
-            self._deadline_misses += missed
-        return missed
+            return self._deadlines.record(due_s, start_s, step_s, done_s, t_s, mode)
 
     def reset_stats(self) -> None:
         """Start the tick statistics over now (counts, rates, deadline accounting), e.g. at the
@@ -1231,7 +1230,6 @@ class ClosedLoop:
         self._last_step_s: float | None = None
         self._step_times_s: collections.deque[float] = collections.deque(maxlen=window)
         self._tick_wall_s: collections.deque[float] = collections.deque(maxlen=2 * window)
-        self._deadline_misses = 0
         self._deadlines = DeadlineTracker(self.spec.period_s)
         self._deadline_cache: tuple[DeadlineTracker, float, DeadlineStats] | None = None
         self._tick_pending: tuple[float, float, float, float, str] | None = None

@@ -871,7 +871,7 @@ class LoopFeed:
         telemetry, inertia = loop.telemetry_now()
         nan = math.nan
         # a tick's goal is the one its controller step tracked (computed once, in run_tick)
-        q_goal = getattr(loop, "last_q_goal", None) if step_s is not None else None
+        q_goal = loop.last_q_goal if step_s is not None else None
         rec.append(
             t_s, m.q_rad, m.qd_rad_s, m.p_plus_kpa, m.p_minus_kpa,
             q_goal if q_goal is not None else loop.q_goal(t_goal_s), u,

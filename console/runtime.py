@@ -140,8 +140,6 @@ _THETA_HISTORY_S = 60.0
 _LOOP_CALL_TIMEOUT_S = 5.0
 # Names of theta files: letters, digits, '.', '_', '-'; no path separators, no leading dot.
 _THETA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
-DEFAULT_THETA_DIR = Path("recordings") / "theta"
-"""Where theta files land by default (beside the recordings, relative to the working directory)."""
 
 
 class ThetaNotFoundError(LookupError):
@@ -382,8 +380,8 @@ class Runtime:
         warm_up: step a throwaway controller of every mode once now, so that
             compiled kernels load before real time starts (see
             :meth:`console.control.ClosedLoop.warm_up`).
-        theta_dir: where theta files are saved and loaded (default
-            ``recordings/theta`` of the working directory).
+        theta_dir: where theta files are saved and loaded (default ``<recordings_dir>/theta``,
+            ``recordings/theta`` of the working directory when neither is given).
         recordings_dir: where live rerun recordings go (default ``recordings/`` of the
             working directory; :mod:`console.recorder`).
         record: write every run (plant and controller mode; a plant switch, a controller
@@ -419,8 +417,8 @@ class Runtime:
             raise ValueError(f"history_s and history_rate_hz must be positive, got {history_s}, {history_rate_hz}")
         validate_mode(controller, plant)
         self._factory = plant_factory or _default_factory(seed)
-        self._theta_dir = Path(theta_dir) if theta_dir is not None else DEFAULT_THETA_DIR
         self._recordings_dir = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
+        self._theta_dir = Path(theta_dir) if theta_dir is not None else self._recordings_dir / "theta"
         # the run recorder: the loop thread hands it a row per tick (console.recorder); None: not recording
         self._feed = LoopFeed(RunRecorder(self._recordings_dir), extra_meta={"seed": seed}) if record else None
         self._model_factory = model_factory or load_model
@@ -1312,7 +1310,7 @@ class Runtime:
         for event in events:
             kg = event.payload_kg if event.kind == "grasp" else 0.0
             try:
-                sim.set_payload(validate_payload_kg(kg, sim.info))
+                sim.set_payload(kg)  # the plant validates it (limit, NaN)
             except ValueError as err:
                 logger.error("goal script %s at t = %.3f s refused: %s", event.kind, event.t_s, err)
                 continue

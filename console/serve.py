@@ -140,8 +140,7 @@ def serve(
                 previous_handlers[sig] = signal.signal(sig, on_signal)
         # theta files and presets live beside the recordings (recordings/theta, recordings/presets)
         folder = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
-        runtime = Runtime(plant, controller=controller, recordings_dir=folder, theta_dir=folder / "theta",
-                          record=record)
+        runtime = Runtime(plant, controller=controller, recordings_dir=folder, record=record)
         presets = PresetStore(folder / "presets")
         runtime.start()
         viewer = Viewer(runtime, host=host, port=viser_port, token=token, presets=presets)

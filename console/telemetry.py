@@ -43,8 +43,8 @@ import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, Field
 
-from plant.interface import Fault
 
+from console.api_common import fault_names, finite_list
 from console.deadline import HISTOGRAM_BIN_US, HISTOGRAM_KEYS, DeadlineStats, Spread
 from console.runtime import Runtime, Snapshot
 
@@ -74,11 +74,6 @@ CLOSE_POLICY_VIOLATION = 1008
 
 
 # -- frames ------------------------------------------------------------------------
-
-
-def _floats(values: Any) -> list[float | None]:
-    """A JSON-safe list: NaN/inf become null."""
-    return [float(v) if math.isfinite(v) else None for v in np.asarray(values, dtype=float).reshape(-1)]
 
 
 def _number(value: float | None) -> float | None:
@@ -120,19 +115,19 @@ def telemetry_frame(snap: Snapshot, seq: int = 0) -> dict[str, Any]:
         "plant_serial": int(snap.plant_serial),
         "t_s": _number(m.t_s),
         "controller": control.mode,
-        "q_rad": _floats(m.q_rad),
-        "qd_rad_s": _floats(m.qd_rad_s),
-        "q_goal_rad": _floats(q_goal),
-        "q_ref_rad": _floats(q_ref),
-        "p_plus_kpa": _floats(m.p_plus_kpa),
-        "p_minus_kpa": _floats(m.p_minus_kpa),
-        "u": _floats(snap.u),
+        "q_rad": finite_list(m.q_rad),
+        "qd_rad_s": finite_list(m.qd_rad_s),
+        "q_goal_rad": finite_list(q_goal),
+        "q_ref_rad": finite_list(q_ref),
+        "p_plus_kpa": finite_list(m.p_plus_kpa),
+        "p_minus_kpa": finite_list(m.p_minus_kpa),
+        "u": finite_list(snap.u),
         "payload_kg": _number(snap.payload_kg),
         "adaptive_law": None if adaptive is None else adaptive.law,
-        "theta": None if adaptive is None else [_floats(t) for t in adaptive.theta_per_link()],
+        "theta": None if adaptive is None else [finite_list(t) for t in adaptive.theta_per_link()],
         "estop": bool(snap.estop),
-        "paused": bool(getattr(snap, "paused", False)),
-        "faults": [str(f.name) for f in Fault if f and f in snap.faults],
+        "paused": bool(snap.paused),
+        "faults": fault_names(snap.faults),
         "last_fault": control.last_fault,
         "loop": {
             "loop_rate_hz": _number(stats.loop_rate_hz),
