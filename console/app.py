@@ -54,6 +54,7 @@ from console.api_recordings import RerunWebViewer, recordings_router
 from console.presets import PresetStore
 from console.api_common import ErrorResponse, fault_names, finite_list
 from console.api_experiments import ExperimentJobs, experiments_router
+from console.api_hardware import hardware_router
 from console.api_run import run_router
 from console.runtime import EStopStatus, Runtime, ThetaFile, ThetaNotFoundError
 from console.telemetry import telemetry_router
@@ -639,6 +640,7 @@ def create_app(
     app.state.rerun_viewer = RerunWebViewer()  # /api/recordings (console.api_recordings); serve stops it
     app.include_router(recordings_router(runtime, app.state.rerun_viewer))
     app.include_router(run_router(runtime))  # /api/run, /api/goal/demos (console.api_run)
+    app.include_router(hardware_router(runtime))  # /api/hardware (console.api_hardware)
     app.state.experiments = ExperimentJobs(runtime.recordings_dir)  # serve stops its processes
     app.include_router(experiments_router(app.state.experiments))  # /api/experiments (console.api_experiments)
 

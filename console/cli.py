@@ -9,6 +9,7 @@ arguments and a handler)::
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
     softarm bench --load [--duration 60] [--baseline-s 20] [--json FILE]
+    softarm bench --bridge [--plant king-louie] [--controller ct-mpc] [--duration 20] [--json FILE]
     softarm recordings list [DIR]          (default DIR: recordings/)
     softarm recordings show FILE [--json]
     softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
@@ -37,11 +38,15 @@ CONTROLLER_CHOICES = (
 )
 
 
+SWITCH_INTERVAL_S = 0.001
+"""The GIL switch interval of the console's processes (Python's default is 5 ms): the
+1 kHz loop thread wakes on time while the viewer, the servers or the rosbridge
+client compute; the emulator's physics and publishers share it the same way."""
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     """Run the console until Ctrl-C / SIGTERM."""
-    # A shorter GIL switch interval lets the 1 kHz loop thread wake on time while
-    # the viewer and the servers compute (the default is 5 ms).
-    sys.setswitchinterval(0.001)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
     from console.access import TOKEN_ENV, AccessError, check_serve_access
 
@@ -53,8 +58,25 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from console.serve import PortInUseError, ServeUrls, serve
 
+    hardware = None
+    if args.hardware:  # the real robot of a hardware file: checked before anything starts
+        from plant.hardware.config import HardwareConfigError, load_hardware_config
+        from plant.hardware.kinematics import SensorKinematics
+        from plant.hardware.plant import HardwareError, HardwarePlant
+
+        try:
+            config = load_hardware_config(args.hardware)
+            calibration = (SensorKinematics.for_plant(config.plant, config).load_calibration(args.calibration)
+                           if args.calibration else None)
+            hardware = HardwarePlant(config, calibration=calibration, connect=False)
+        except (HardwareConfigError, ValueError, OSError) as err:
+            print(f"softarm serve: {err}", file=sys.stderr, flush=True)
+            return 2
+        args.plant = config.plant
+
     def on_ready(urls: ServeUrls) -> None:
-        print(f"softarm console: {args.plant}, controller {args.controller}", flush=True)
+        where = f" (the real robot of {args.hardware})" if args.hardware else ""
+        print(f"softarm console: {args.plant}{where}, controller {args.controller}", flush=True)
         print(f"  operator page: {urls.console_url}", flush=True)
         print(f"  3D view:       {urls.viser_url}", flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
@@ -67,11 +89,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         serve(
             args.plant, controller=args.controller, host=args.host, port=args.port,
             viser_port=args.viser_port, on_ready=on_ready, token=token,
-            recordings_dir=args.recordings_dir, record=not args.no_record,
+            recordings_dir=args.recordings_dir, record=not args.no_record, hardware=hardware,
         )
     except PortInUseError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 1
+    except RuntimeError as err:
+        if hardware is None or not isinstance(err, HardwareError):
+            raise
+        print(f"softarm serve: {err}", file=sys.stderr, flush=True)
+        return 2
     except KeyboardInterrupt:
         print("softarm console: stop forced.", file=sys.stderr, flush=True)
         return 130
@@ -123,6 +150,13 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         help="where each run's rerun recording goes (default: $SOFTARM_RECORDINGS_DIR or %(default)s)",
     )
     p.add_argument("--no-record", action="store_true", help="do not record the runs")
+    p.add_argument(
+        "--hardware", metavar="FILE.toml", default=None,
+        help="drive the real robot of this hardware file over rosbridge (plant/hardware/examples/; the plant "
+        "comes from the file); `softarm emulate-hardware` stands in for the robot",
+    )
+    p.add_argument("--calibration", metavar="FILE.json", default=None,
+                   help="zero-pose calibration of the IMU or trackers (with --hardware)")
     p.set_defaults(handler=_cmd_serve)
 
 
@@ -197,7 +231,7 @@ def _cmd_bench_load(args: argparse.Namespace) -> int:
 
     from console.bench_load import LoadConfig, format_load_bench, run_load_bench
 
-    cfg = LoadConfig(duration_s=args.duration, baseline_s=args.baseline_s)
+    cfg = LoadConfig(duration_s=60.0 if args.duration is None else args.duration, baseline_s=args.baseline_s)
     bars: list[tqdm] = []
 
     def on_phase(name: str, length_s: float):
@@ -228,12 +262,58 @@ def _cmd_bench_load(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_bridge(args: argparse.Namespace) -> int:
+    """The control loop through rosbridge to the emulator, beside the simulator."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from console.bench_bridge import BridgeBenchConfig, format_bridge_bench, run_bridge_bench
+
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as `softarm serve` runs its loop
+
+    try:
+        cfg = BridgeBenchConfig(plant=args.plant or "king-louie", controller=args.controller or "ct-mpc",
+                                duration_s=20.0 if args.duration is None else args.duration)
+    except ValueError as err:
+        print(f"softarm bench --bridge: {err}", file=sys.stderr)
+        return 2
+    bars: dict[str, tqdm] = {}
+
+    def on_progress(phase: str, elapsed_s: float, length_s: float) -> None:
+        if phase not in bars:
+            for bar in bars.values():
+                bar.close()
+            bars[phase] = tqdm(total=round(length_s), desc=f"{phase:>9}", unit="s", file=sys.stderr,
+                               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s")
+        bar = bars[phase]
+        bar.update(round(elapsed_s) - bar.n)
+
+    try:
+        doc = run_bridge_bench(cfg, json_path=Path(args.json) if args.json else None, on_progress=on_progress)
+    except Exception as err:  # noqa: BLE001 - the emulator, the bridge: say what failed
+        print(f"softarm bench --bridge: {type(err).__name__}: {err}", file=sys.stderr)
+        return 1
+    finally:
+        for bar in bars.values():
+            bar.close()
+    print(format_bridge_bench(doc))
+    if args.json:
+        print(f"\nwrote {args.json}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     """Controller step times and simulator speed, side by side in one run."""
     from pathlib import Path
 
+    if args.load and args.bridge:
+        print("softarm bench: --load and --bridge are two benchmarks; pick one", file=sys.stderr)
+        return 2
     if args.load:
         return _cmd_bench_load(args)
+    if args.bridge:
+        return _cmd_bench_bridge(args)
     from console.bench import HEADER, format_bench, format_row, run_bench
 
     print(HEADER, flush=True)
@@ -267,8 +347,15 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
         help="instead: run `softarm serve` (King Louie, CT-MPC) and measure its control deadlines idle and under "
         "3 telemetry WebSocket clients, a viser client and 50 API requests/s (console.bench_load)",
     )
-    p.add_argument("--duration", type=float, default=60.0, metavar="S",
-                   help="--load: seconds under load (default: %(default)s)")
+    p.add_argument(
+        "--bridge", action="store_true",
+        help="instead: the console's control loop on the simulator, then through rosbridge to the hardware "
+        "emulator in its own process; deadlines, sensor and command latency side by side (console.bench_bridge)",
+    )
+    p.add_argument("--plant", choices=("grub", "king-louie", "baxter"), help="--bridge: the robot (king-louie)")
+    p.add_argument("--controller", help="--bridge: the control mode (ct-mpc)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="--load: seconds under load (60); --bridge: seconds per phase (20)")
     p.add_argument("--baseline-s", type=float, default=20.0, metavar="S",
                    help="--load: seconds of the idle baseline, measured first (default: %(default)s)")
     p.set_defaults(handler=_cmd_bench)
@@ -387,7 +474,7 @@ def _cmd_emulate_hardware(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    sys.setswitchinterval(0.001)  # the physics and the publishers share the GIL
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # the physics and the publishers share the GIL
     from pathlib import Path
 
     from plant.hardware.emulator import EmulatorError, HardwareEmulator, default_config_path, load_config

@@ -458,6 +458,7 @@ class Runtime:
         self._estop_since_t_s: float | None = None
         self._estop_reason: str | None = None
         self._estop_u: np.ndarray | None = None  # the safe command written every iteration (loop thread)
+        self._estop_written_s = -math.inf  # wall time of its last write (throttled on hardware)
         self._paused = False  # written under the sim lock, read by the loop under it
         self._last_goal_event: GoalEvent | None = None  # published under the pub lock
 
@@ -647,6 +648,35 @@ class Runtime:
         with self._pub_lock:
             return float(self._latest.t_s)
 
+    # ------------------------------------------------------------------ hardware
+
+    @property
+    def hardware(self) -> bool:
+        """Whether the plant is a real robot (:class:`plant.hardware.plant.HardwarePlant`)."""
+        return bool(self._sim.info.extra.get("hardware"))
+
+    def hardware_status(self) -> dict | None:
+        """The robot's connection, watchdog state and per-topic rates and latencies
+        (:meth:`plant.hardware.plant.HardwarePlant.hardware_status`); None when simulated.
+        The hardware plant has a lock of its own: no simulator lock is taken."""
+        status = getattr(self._sim, "hardware_status", None)
+        return status() if status is not None else None
+
+    def clear_hardware_fault(self) -> tuple[bool, str]:
+        """Release the hardware watchdog's latched safe state: ``(True, "")``, or ``(False,
+        why)`` while its cause persists.
+
+        Raises:
+            ValueError: the plant is simulated (no watchdog).
+        """
+        clear = getattr(self._sim, "clear_fault", None)
+        if clear is None:
+            raise ValueError("no hardware watchdog: the plant is simulated")
+        ok, why = clear()
+        logger.warning("hardware fault %s on %s%s", "cleared" if ok else "not cleared", self.plant,
+                       "" if ok else f": {why}")
+        return ok, why
+
     # ------------------------------------------------------------------ run control
 
     @property
@@ -660,7 +690,10 @@ class Runtime:
 
         Raises:
             EStopEngagedError: the emergency stop is engaged (its vent must run in the physics).
+            ValueError: the plant is a real robot (its physics does not wait).
         """
+        if self.hardware:
+            raise ValueError(f"the real {self.plant} cannot be paused: stop the goal, or engage the e-stop")
         with self._switch_lock:
             blocked = self._estop_blocks()
             if blocked is not None:
@@ -772,12 +805,19 @@ class Runtime:
                 target = np.asarray(sim.u, dtype=float)  # a diverged measurement: hold the command
         self._estop_u = np.clip(target, info.u_min, info.u_max)
         loop.engage_estop(float(m.t_s))
-        self._write_safe_command(sim)
+        self._write_safe_command(sim, now=True)
 
-    def _write_safe_command(self, sim: SimulatedPlant) -> None:
-        """Write the e-stop's safe command (sim lock held)."""
+    def _write_safe_command(self, sim: SimulatedPlant, *, now: bool = False) -> None:
+        """Write the e-stop's safe command (sim lock held): every iteration on the simulator, at
+        most once per command period on a real robot (each write is a message over the bridge),
+        at once when ``now``."""
         if self._estop_u is None:
             return
+        period_s = float(getattr(sim, "write_period_s", 0.0))
+        wall_s = time.perf_counter()
+        if not now and wall_s - self._estop_written_s < period_s:
+            return
+        self._estop_written_s = wall_s
         status = sim.write(Command(self._estop_u))
         with self._pub_lock:
             self._u = np.asarray(status.applied, dtype=float).copy()
@@ -1100,9 +1140,11 @@ class Runtime:
         its initial input, no payload and the goal held at zero.
 
         Raises:
-            ValueError: an unknown name (the message lists the valid ones); the
-                old plant keeps running untouched.
+            ValueError: an unknown name (the message lists the valid ones), or the
+                console drives a real robot; the old plant keeps running untouched.
         """
+        if self.hardware:
+            raise ValueError(f"the console drives the real {self.plant} (its hardware file): no plant switch")
         with self._switch_lock:
             new_sim = self._factory(name)  # raises UnknownPlantError (a ValueError)
             mode = mode_for_plant(self._loop.mode, new_sim.info.name)
@@ -1269,6 +1311,9 @@ class Runtime:
                     due = self._due_steps(now_s, dt_s)
                     to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
                 tick_now = to_tick is not None and to_tick <= due
+                keepalive = getattr(sim, "keepalive", None)
+                if keepalive is not None and not tick_now and not self._estop_engaged:
+                    keepalive()  # hardware in open loop or paused: re-send the held command each period
                 n = min(due, max(to_tick, 0)) if to_tick is not None else due
                 self._step_physics(sim, n)
                 if n > 0:

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import uvicorn
 
@@ -30,6 +31,9 @@ from console.presets import PresetStore
 from console.recorder import DEFAULT_RECORDINGS_DIR
 from console.runtime import Runtime
 from console.viewer import Viewer
+
+if TYPE_CHECKING:
+    from plant.hardware.plant import HardwarePlant
 
 __all__ = ["PortInUseError", "ServeUrls", "bind_socket", "serve"]
 
@@ -94,6 +98,7 @@ def serve(
     token: str | None = None,
     recordings_dir: str | None = None,
     record: bool = True,
+    hardware: HardwarePlant | None = None,
 ) -> None:
     """Run the console until SIGINT/SIGTERM (or ``stop_event``), then stop cleanly.
 
@@ -110,6 +115,13 @@ def serve(
             clients must give (:mod:`console.access`); required unless ``host`` is loopback.
         recordings_dir: where each run's rerun recording goes (default ``recordings/``), with the
             theta files and presets in its ``theta`` and ``presets`` folders.
+        hardware: drive this real robot (:class:`plant.hardware.plant.HardwarePlant`, built with
+            ``connect=False``) instead of a simulated ``plant``: it connects after the controllers'
+            warm-up (no heartbeat gap meanwhile) and before the loop starts, and is closed last.
+
+    Raises (besides the above):
+        plant.hardware.plant.HardwareError: the robot could not be reached or does not match its
+            hardware file; nothing was started.
         record: record every run (:mod:`console.recorder`); False: nothing is written.
 
     Raises:
@@ -140,8 +152,12 @@ def serve(
                 previous_handlers[sig] = signal.signal(sig, on_signal)
         # theta files and presets live beside the recordings (recordings/theta, recordings/presets)
         folder = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
-        runtime = Runtime(plant, controller=controller, recordings_dir=folder, record=record)
+        factory = (lambda _name: hardware) if hardware is not None else None
+        runtime = Runtime(hardware.info.name if hardware is not None else plant, controller=controller,
+                          recordings_dir=folder, record=record, plant_factory=factory)
         presets = PresetStore(folder / "presets")
+        if hardware is not None:
+            hardware.connect()  # a clear HardwareError, never a half-connected robot
         runtime.start()
         viewer = Viewer(runtime, host=host, port=viser_port, token=token, presets=presets)
         viewer.start()
@@ -197,6 +213,8 @@ def serve(
             experiments.close()  # no experiment process outlives the console
         if runtime is not None:
             runtime.stop()
+        if hardware is not None:
+            hardware.close()  # the robot's heartbeat watchdog then puts it in its safe state
         sock.close()
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]

@@ -112,7 +112,9 @@ _THETA_PLOT_PERIOD_S = 0.5
 # Fault notifications: at most one of each kind this often, s; and the plant faults worth one
 # (clamped commands and saturated chambers are normal under MPC's bounds).
 _NOTICE_PERIOD_S = 5.0
-_NOTIFIED_PLANT_FAULTS = (Fault.REJECTED_COMMAND, Fault.STALE_SENSOR, Fault.SENSOR_NAN)
+_NOTIFIED_PLANT_FAULTS = (
+    Fault.REJECTED_COMMAND, Fault.STALE_SENSOR, Fault.SENSOR_NAN, Fault.SENSOR_JUMP, Fault.PRESSURE_FAULT,
+)
 # The live charts are redrawn at most this often, s (each redraw sends every series' window;
 # the status lines and sliders refresh at the GUI rate).
 _CHART_PERIOD_S = 0.25

@@ -40,6 +40,8 @@ class Fault(enum.Flag):
     STALE_SENSOR = enum.auto()      # sensor data older than allowed (hardware)
     SENSOR_NAN = enum.auto()        # a sensor produced NaN (hardware)
     PRESSURE_SATURATED = enum.auto()  # a chamber sits at its saturation pressure
+    SENSOR_JUMP = enum.auto()       # a sensor moved implausibly between samples (hardware)
+    PRESSURE_FAULT = enum.auto()    # a chamber does not follow its commands: a leak, a valve (hardware)
 
 
 class InputKind(str, enum.Enum):

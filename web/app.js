@@ -1,7 +1,7 @@
 // softarm operator page: polls /api/health, /api/state and /api/controller, embeds the viser view,
 // attaches payloads (PUT /api/payload), engages / clears the emergency stop (POST /api/estop[/clear]),
-// pauses / runs / resets the simulation (/api/run), lists the recordings (/api/recordings) and runs
-// headless experiments (/api/experiments).
+// pauses / runs / resets the simulation (/api/run), lists the recordings (/api/recordings), runs
+// headless experiments (/api/experiments) and, on a real robot, shows its connection (/api/hardware).
 "use strict";
 
 const POLL_MS = 500;
@@ -481,3 +481,51 @@ $("experiment-cancel").addEventListener("click", async () => {
 });
 
 loadExperiments();
+
+// -- The real robot (GET /api/hardware, 404 on a simulated plant; POST /api/hardware/clear): the
+// connection, the watchdog's state and reason, and each topic's rate, age and latency.
+
+const HARDWARE_POLL_MS = 1000;
+
+function topicRow(name, topic) {
+  const row = document.createElement("tr");
+  const latency = topic.latency_ms ? `${fmt(topic.latency_ms.p50, 1)} / ${fmt(topic.latency_ms.max, 1)}` : "\u2013";
+  for (const text of [name, fmt(topic.rate_hz, 0), fmt(topic.age_ms, 0), latency]) {
+    row.insertCell().textContent = text;
+  }
+  return row;
+}
+
+async function pollHardware() {
+  let again = true;
+  try {
+    const response = await fetch("/api/hardware", { cache: "no-store" });
+    if (response.status === 404) {
+      again = false; // simulated: nothing to show, ever (a plant switch cannot make it hardware)
+      return;
+    }
+    const hw = await answerOf(response);
+    $("hardware-panel").hidden = false;
+    const state = hw.connected ? "connected" : "NOT CONNECTED";
+    $("hardware-state").textContent = `${hw.plant} at ${hw.url}: ${state}`
+      + (hw.fault ? ` \u00b7 FAULT, ${hw.safe_state}: ${hw.reason}` : " \u00b7 watchdog ok");
+    $("hardware-state").classList.toggle("fault", Boolean(hw.fault) || !hw.connected);
+    $("hardware-topics").replaceChildren(...Object.entries(hw.topics).map(([name, t]) => topicRow(name, t)));
+    $("hardware-clear").hidden = !hw.fault;
+  } catch (err) {
+    showError("hardware-error", `hardware: ${err.message}`);
+  } finally {
+    if (again) window.setTimeout(pollHardware, HARDWARE_POLL_MS);
+  }
+}
+
+$("hardware-clear").addEventListener("click", async () => {
+  try {
+    await answerOf(await fetch("/api/hardware/clear", { method: "POST" }));
+    showError("hardware-error", null);
+  } catch (err) {
+    showError("hardware-error", `not cleared: ${err.message}`);
+  }
+});
+
+pollHardware();
