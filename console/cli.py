@@ -14,6 +14,8 @@ arguments and a handler)::
     softarm recordings show FILE [--json]
     softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
                   [--seed N] [--max-rate HZ] [--ros-version 1|2] [--stats-every S]
+    softarm tune EXPERIMENT --space SPACE.toml [--trials N] [--workers N] [--ray ADDRESS]
+                  [--sampler tpe|random|grid|cmaes] [--seed N] [--out DIR] [--no-final]
 
 Heavy modules (numpy, viser, uvicorn) are imported inside the handlers, after
 :func:`main` has set the process environment (one BLAS thread: the loop's
@@ -223,15 +225,22 @@ def add_experiment_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_experiment)
 
 
+def load_bench_config(args: argparse.Namespace):
+    """`softarm bench --load`'s LoadConfig from the command line (60 s under load by default)."""
+    from console.bench_load import LoadConfig
+
+    return LoadConfig(duration_s=60.0 if args.duration is None else args.duration, baseline_s=args.baseline_s)
+
+
 def _cmd_bench_load(args: argparse.Namespace) -> int:
     """The control loop's deadlines with the console idle and under a browser's load."""
     from pathlib import Path
 
     from tqdm import tqdm
 
-    from console.bench_load import LoadConfig, format_load_bench, run_load_bench
+    from console.bench_load import format_load_bench, run_load_bench
 
-    cfg = LoadConfig(duration_s=60.0 if args.duration is None else args.duration, baseline_s=args.baseline_s)
+    cfg = load_bench_config(args)
     bars: list[tqdm] = []
 
     def on_phase(name: str, length_s: float):
@@ -546,6 +555,98 @@ def add_emulate_hardware_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_emulate_hardware)
 
 
+def _cmd_tune(args: argparse.Namespace) -> int:
+    """Search an experiment's gains on the simulator (console.tuning)."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from console.tuning.report import format_comparison
+    from console.tuning.space import SpaceError, load_space
+    from console.tuning.study import StudyError, TuneOptions, run_tuning
+
+    try:
+        opts = TuneOptions(trials=args.trials, workers=args.workers, sampler=args.sampler, seed=args.seed,
+                           ray=args.ray, final_runs=not args.no_final)
+        space = load_space(args.experiment, args.space)
+    except (SpaceError, ValueError) as err:
+        print(f"softarm tune: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("tuning") / Path(args.experiment).stem
+    n_var = len(space.robust.combinations())
+    print(f"tuning {space.controller_label} of {args.experiment}: {len(space.params)} parameters, "
+          f"{opts.trials} trials x {n_var} run(s), {opts.workers} worker(s) on "
+          f"{'Ray ' + opts.ray if opts.ray else 'a local process pool'}; minimizing {space.objective.text()}"
+          + (f", {', '.join(c.text() for c in space.objective.constraints)}" if space.objective.constraints else "")
+          + f"\nstudy: {out / 'study.db'} (run the same command again to resume)", file=sys.stderr)
+    bar = tqdm(total=opts.trials, desc="trials", unit="trial", file=sys.stderr)
+
+    def on_progress(status: dict) -> None:
+        bar.update(status["trials_done"] - bar.n)
+        best = status["best"]
+        if best:
+            bar.set_postfix_str(f"best {best['value']:.4g} (trial {best['trial']}), failed {status['trials_failed']}")
+
+    try:
+        status = run_tuning(space, out, opts, on_progress=on_progress)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"\ninterrupted: the finished trials are kept in {out / 'study.db'}; run the same command to go on",
+              file=sys.stderr)
+        return 130
+    except (StudyError, RuntimeError) as err:
+        bar.close()
+        print(f"softarm tune: {err}", file=sys.stderr)
+        return 1
+    bar.close()
+    best, defaults = status["best"], status["defaults"]
+    if best is None:
+        print("no trial finished; see trials.csv for the errors")
+        return 1
+    print(f"best: trial {best['trial']}, objective {best['value']:.4g}"
+          + ("" if best["feasible"] else " (NO trial met the constraints)")
+          + (f" against {defaults['value']:.4g} with the defaults (trial 0)" if defaults else ""))
+    for name, value in best["params"].items():
+        print(f"  {name} = {value:.6g}")
+    final = status.get("final") or {}
+    if final.get("comparison"):
+        print("\nthe full experiment, defaults -> tuned:")
+        print(format_comparison(final))
+    print(f"\nwrote {out}/: trials.csv, objective.png, slices.png"
+          + (", importance.png" if final.get("importance") else "")
+          + (", best-preset.toml" if final.get("preset") else "")
+          + (", defaults/ and best/ (full runs, the best's recording)" if final.get("comparison") else ""))
+    return 0
+
+
+def add_tune_parser(subparsers: argparse._SubParsersAction) -> None:
+    """``softarm tune``: search gains on many simulated runs."""
+    from console.tuning.study import SAMPLERS
+
+    p = subparsers.add_parser(
+        "tune",
+        parents=[_common_options()],
+        help="search an experiment's gains on the simulator (Optuna), locally or on Ray",
+        description="Search the keys of a space file (ranges, log scales, integers) for the lowest objective "
+        "(a metric of metrics.json, per link or overall, with constraints), each trial a seeded simulated "
+        "experiment; optionally worst-cased over seeds and plant variations. The study persists in "
+        "OUT/study.db: the same command resumes it. Writes trials.csv, plots, best-preset.toml and full "
+        "runs of the defaults and the best into OUT.",
+    )
+    p.add_argument("experiment", help="a shipped experiment name or a TOML file")
+    p.add_argument("--space", required=True, metavar="SPACE.toml",
+                   help="what to search (console/tuning/spaces/ has one per shipped experiment)")
+    p.add_argument("--trials", type=int, default=30, help="trials in all, the defaults included (%(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="trials run at once (%(default)s)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run the trials as Ray tasks: 'local' starts a local Ray "
+                   "instance, else the address of a running cluster (needs softarm[ray])")
+    p.add_argument("--sampler", choices=SAMPLERS, default="tpe", help="Optuna's sampler (%(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="the sampler's seed (%(default)s)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default tuning/<experiment>)")
+    p.add_argument("--no-final", action="store_true", help="skip the full runs of the defaults and the best")
+    p.set_defaults(handler=_cmd_tune)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``softarm`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(
@@ -557,6 +658,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_parser(subparsers)
     add_recordings_parser(subparsers)
     add_emulate_hardware_parser(subparsers)
+    add_tune_parser(subparsers)
     return parser
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from console.bench_load import LoadConfig, format_load_bench
-from console.cli import build_parser
+from console.cli import build_parser, load_bench_config
 
 PHASE_KEYS = {
     "wall_s", "control_rate_hz", "rate_hz", "ticks", "ticks_written", "ticks_due", "deadlines_met",
@@ -93,7 +93,8 @@ def test_the_table_names_every_row_and_the_verdict(bench) -> None:
 
 def test_the_cli_defaults_are_the_issues_numbers() -> None:
     args = build_parser().parse_args(["bench", "--load"])
-    assert args.load and args.duration == 60.0 and args.baseline_s == 20.0
+    resolved = load_bench_config(args)
+    assert args.load and resolved.duration_s == 60.0 and resolved.baseline_s == 20.0
     cfg = LoadConfig()
     assert (cfg.clients, cfg.ws_rate_hz, cfg.request_rate_hz, cfg.plant, cfg.controller) == (
         3, 30.0, 50.0, "king-louie", "ct-mpc")

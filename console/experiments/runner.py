@@ -598,8 +598,11 @@ def _plot_predictions(path: Path, t: np.ndarray, q_true_deg, u_deg, predictions,
 # -- the whole experiment -------------------------------------------------------------------
 
 
-def run_experiment(experiment: Experiment, out_dir: Path, progress: Progress | None = None, record: bool = True) -> dict:
-    """Run ``experiment``, write its outputs into ``out_dir``, return metrics.json's content."""
+def run_experiment(
+    experiment: Experiment, out_dir: Path, progress: Progress | None = None, record: bool = True, plots: bool = True
+) -> dict:
+    """Run ``experiment``, write its outputs into ``out_dir``, return metrics.json's content
+    (``plots=False``: no PNGs, as a tuning trial runs it)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     setup = _setup(experiment)
     if experiment.kind == "model-accuracy":
@@ -639,13 +642,14 @@ def run_experiment(experiment: Experiment, out_dir: Path, progress: Progress | N
                 doc_run["tuning"] = {"weight_factors": factors, "trials": trials}
             docs.append(doc_run)
             runs.append((section.display, arrays))
-        _plot_responses(out_dir / "responses.png", setup, runs)
-        if any(arr.theta is not None for _, arr in runs):
-            _plot_adaptation(out_dir / "adaptation.png", setup, runs, docs)
-        if any(arr.inertia_kg_m2 is not None for _, arr in runs):
-            _plot_estimates(out_dir / "estimates.png", setup, runs)
-        if ee_series:
-            _plot_end_effector(out_dir / "end_effector.png", setup, ee_series)
+        if plots:
+            _plot_responses(out_dir / "responses.png", setup, runs)
+            if any(arr.theta is not None for _, arr in runs):
+                _plot_adaptation(out_dir / "adaptation.png", setup, runs, docs)
+            if any(arr.inertia_kg_m2 is not None for _, arr in runs):
+                _plot_estimates(out_dir / "estimates.png", setup, runs)
+            if ee_series:
+                _plot_end_effector(out_dir / "end_effector.png", setup, ee_series)
         doc = {"experiment": experiment.name, "plant": experiment.plant.name, "kind": experiment.kind,
                "goal_kind": experiment.goal.kind, "runs": docs}
     doc["description"] = experiment.description

@@ -260,7 +260,8 @@ def apply_overrides(doc: dict, overrides: list[str]) -> dict:
     return doc
 
 
-def _describe(err: ValidationError) -> str:
+def describe_validation_error(err: ValidationError) -> str:
+    """A pydantic error as 'unknown key ...' / 'key: message' items, joined by '; '."""
     lines = []
     for e in err.errors():
         where = ".".join(str(p) for p in e["loc"])
@@ -287,4 +288,4 @@ def load_experiment(name_or_file: str | Path, overrides: list[str] | None = None
     try:
         return Experiment.model_validate(doc)
     except ValidationError as err:
-        raise ExperimentError(f"{path.name}: {_describe(err)}") from None
+        raise ExperimentError(f"{path.name}: {describe_validation_error(err)}") from None

@@ -1,0 +1,52 @@
+"""Stand-in trial evaluations for tests/test_tuning.py: they run in the pool's spawned
+workers (importable there: the workers get this process's sys.path), each logging its
+call to the file named by $SOFTARM_TEST_TUNING_LOG so the test can count the runs."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+
+def _alpha(doc: dict) -> float:
+    value = doc["controllers"][0]["weights"]["alpha"]
+    return float(value[0] if isinstance(value, (list, tuple)) else value)
+
+
+def _log(alpha: float) -> None:
+    with open(os.environ["SOFTARM_TEST_TUNING_LOG"], "a") as f:
+        f.write(f"{alpha!r}\n")
+
+
+def _run(alpha: float, links=(2, 3, 4)) -> dict:
+    rms = 1.0 + abs(math.log(alpha / 20.0))  # best at alpha = 20
+    return {"links": {str(link): {"rms_error_deg": rms, "overshoot_pct": 1.0} for link in links}}
+
+
+def misbehaving(doc: dict, out_dir: str | None) -> dict:
+    """alpha > 60: the worker dies; 40 < alpha <= 60: never returns; alpha < 3: raises."""
+    alpha = _alpha(doc)
+    _log(alpha)
+    if alpha > 60:
+        os._exit(3)
+    if alpha > 40:
+        time.sleep(3600)
+    if alpha < 3:
+        raise ValueError("the plant exploded")
+    return _run(alpha)
+
+
+def interrupting(doc: dict, out_dir: str | None) -> dict:
+    """The third call presses Ctrl-C in the study's process (once) and never returns."""
+    alpha = _alpha(doc)
+    _log(alpha)
+    marker = Path(os.environ["SOFTARM_TEST_TUNING_LOG"] + ".interrupted")
+    calls = Path(os.environ["SOFTARM_TEST_TUNING_LOG"]).read_text().split()
+    if len(calls) == 3 and not marker.exists():
+        marker.write_text("once")
+        os.kill(os.getppid(), signal.SIGINT)
+        time.sleep(3600)
+    return _run(alpha)
