@@ -808,6 +808,7 @@ class LoopFeed:
         self._mode: str | None = None
         self._period_s = 0.0
         self._next_sample_t_s = -math.inf
+        self._last_t_s = -math.inf
         self._weights: Any = None
         self._goal: Any = None
         self._payload: float | None = None
@@ -827,6 +828,7 @@ class LoopFeed:
         """Start the recorder's writer; the next row starts a new run (also after a :meth:`close`)."""
         self._loop = self._mode = None
         self._next_sample_t_s = -math.inf
+        self._last_t_s = -math.inf
         self.recorder.start()
 
     def close(self) -> None:
@@ -865,7 +867,13 @@ class LoopFeed:
         rec = self.recorder
         mode = loop.active_mode
         t_s = float(m.t_s)
-        if loop is not self._loop or mode != self._mode:
+        new_run = loop is not self._loop or mode != self._mode
+        if not new_run and t_s <= self._last_t_s:
+            # the same measurement again: a late control tick right after a sample row (e-stop just
+            # cleared, no physics step between them); the recording's time must increase
+            return
+        self._last_t_s = t_s
+        if new_run:
             self._new_run(loop, mode, t_s, payload_kg, estop)
         self._changes(loop, t_s, payload_kg, estop, estop_reason)
         telemetry, inertia = loop.telemetry_now()
