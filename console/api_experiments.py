@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -32,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from console.experiments.schema import ExperimentError, load_experiment, named_experiments
 
-__all__ = ["ExperimentJobs", "experiments_router", "JobResponse"]
+__all__ = ["ExperimentJobs", "experiments_router", "JobResponse", "start_low_priority"]
 
 JobState = Literal["running", "done", "failed", "cancelled"]
 _PROGRESS_RE = re.compile(r"^\s*(.*?):\s*(\d+)%\|")  # tqdm: "     ct-mpc:  45%|####  | 450/1000 ..."
@@ -121,11 +122,7 @@ class ExperimentJobs:
             args = [*self._command, name, "--out", str(out)]
             for override in overrides:
                 args += ["--set", override]
-            env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-            proc = subprocess.Popen(
-                args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                preexec_fn=_lower_priority if os.name == "posix" else None,
-            )
+            proc = start_low_priority(args)
             job = self._jobs[job_id] = _Job(job_id, name, list(overrides), out, proc)
         threading.Thread(target=self._follow_stderr, args=(job,), daemon=True, name=f"experiment-{job_id}").start()
         threading.Thread(target=self._follow_stdout, args=(job,), daemon=True).start()
@@ -190,8 +187,21 @@ class ExperimentJobs:
                 self.cancel(job.id)
 
 
+def start_low_priority(args: list[str]) -> subprocess.Popen:
+    """Start ``args`` as a background child of the console: ``nice`` 10, one BLAS thread,
+    unbuffered Python output, stdout and stderr piped (text), SIGINT at its default
+    (a console started with SIGINT ignored would otherwise pass that on: the child then
+    could not be interrupted). Shared with :mod:`console.api_tuning`."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        preexec_fn=_lower_priority if os.name == "posix" else None,
+    )
+
+
 def _lower_priority() -> None:
     os.nice(10)
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _response(job: _Job) -> JobResponse:

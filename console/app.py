@@ -54,6 +54,7 @@ from console.api_recordings import RerunWebViewer, recordings_router
 from console.presets import PresetStore
 from console.api_common import ErrorResponse, fault_names, finite_list
 from console.api_experiments import ExperimentJobs, experiments_router
+from console.api_tuning import TuningJobs, tuning_router
 from console.api_hardware import hardware_router
 from console.api_run import run_router
 from console.runtime import EStopStatus, Runtime, ThetaFile, ThetaNotFoundError
@@ -635,7 +636,8 @@ def create_app(
         runtime.reset()
         return state()
 
-    app.include_router(presets_router(runtime, presets if presets is not None else PresetStore()))
+    presets = presets if presets is not None else PresetStore()
+    app.include_router(presets_router(runtime, presets))
     app.include_router(telemetry_router(runtime))  # WS /api/telemetry, GET /api/loop (console.telemetry)
     app.state.rerun_viewer = RerunWebViewer()  # /api/recordings (console.api_recordings); serve stops it
     app.include_router(recordings_router(runtime, app.state.rerun_viewer))
@@ -643,6 +645,9 @@ def create_app(
     app.include_router(hardware_router(runtime))  # /api/hardware (console.api_hardware)
     app.state.experiments = ExperimentJobs(runtime.recordings_dir)  # serve stops its processes
     app.include_router(experiments_router(app.state.experiments))  # /api/experiments (console.api_experiments)
+    # /api/tuning (console.api_tuning): gain-tuning studies in recordings/tuning, their best loaded as presets
+    app.state.tuning = TuningJobs(runtime.recordings_dir / "tuning")  # stopped at exit, or by tuning.close()
+    app.include_router(tuning_router(app.state.tuning, runtime, presets))
 
     return app
 

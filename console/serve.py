@@ -138,6 +138,7 @@ def serve(
     server_thread: threading.Thread | None = None
     rerun_viewer = None  # the recordings API's rerun web viewer (console.api_recordings)
     experiments = None  # the experiment jobs (console.api_experiments)
+    tuning = None  # the tuning studies (console.api_tuning)
     previous_handlers: dict[int, object] = {}
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -172,6 +173,7 @@ def serve(
         app = create_app(runtime, urls.viser_url, token=token, presets=presets)
         rerun_viewer = app.state.rerun_viewer  # stopped below, with the servers
         experiments = app.state.experiments  # running experiment processes, stopped below
+        tuning = app.state.tuning  # a running tuning study, interrupted below (resumable)
         config = uvicorn.Config(
             app, log_level="warning", access_log=False, timeout_graceful_shutdown=3, lifespan="off",
             # telemetry frames are ~1 kB of JSON: compressing them per client costs the loop's
@@ -211,6 +213,8 @@ def serve(
             rerun_viewer.close()
         if experiments is not None:
             experiments.close()  # no experiment process outlives the console
+        if tuning is not None:
+            tuning.close()
         if runtime is not None:
             runtime.stop()
         if hardware is not None:

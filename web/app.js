@@ -1,7 +1,8 @@
 // softarm operator page: polls /api/health, /api/state and /api/controller, embeds the viser view,
 // attaches payloads (PUT /api/payload), engages / clears the emergency stop (POST /api/estop[/clear]),
 // pauses / runs / resets the simulation (/api/run), lists the recordings (/api/recordings), runs
-// headless experiments (/api/experiments) and, on a real robot, shows its connection (/api/hardware).
+// headless experiments (/api/experiments), gain-tuning studies (/api/tuning) and, on a real robot,
+// shows its connection (/api/hardware).
 "use strict";
 
 const POLL_MS = 500;
@@ -481,6 +482,128 @@ $("experiment-cancel").addEventListener("click", async () => {
 });
 
 loadExperiments();
+
+// -- Tuning (GET /api/tuning/spaces, POST /api/tuning, GET /api/tuning/{id}, POST .../stop and
+// .../load-best): a `softarm tune` study of a shipped space runs in its own low-priority process;
+// its best gains so far show against the defaults, and when it is done they load as a preset.
+
+const TUNING_POLL_MS = 1000;
+let tuningStudy = null;
+
+const tuningActive = (study) => study.state === "running" || study.state === "reporting";
+// three significant digits: the metrics span 1e-3 (overshoot %) to 1e2 (RMS error, deg)
+const sig = (value) =>
+  (typeof value === "number" && Number.isFinite(value) ? String(Number(value.toPrecision(3))) : "\u2013");
+
+async function loadTuning() {
+  try {
+    const spaces = await getJson("/api/tuning/spaces");
+    $("tuning-space").replaceChildren(...spaces.map((space) => {
+      const option = document.createElement("option");
+      option.value = space.name;
+      option.textContent = space.name;
+      return option;
+    }));
+    const studies = await getJson("/api/tuning");
+    if (studies.length) {
+      showStudy(studies[studies.length - 1]);
+      followStudy();
+    }
+  } catch (err) {
+    showError("tuning-error", `tuning: ${err.message}`);
+  }
+}
+
+function comparisonText(comparison) {
+  const lines = ["link  metric         defaults -> tuned"];
+  for (const [link, metrics] of Object.entries(comparison)) {
+    for (const [metric, pair] of Object.entries(metrics)) {
+      lines.push(`${link.padEnd(6)}${metric.padEnd(15)}${sig(pair.defaults)} -> ${sig(pair.best)}`);
+    }
+  }
+  return lines.join("\n");
+}
+
+function showStudy(study) {
+  tuningStudy = study;
+  const active = tuningActive(study);
+  $("tuning-start").disabled = active;
+  $("tuning-stop").hidden = !active;
+  $("tuning-stop").disabled = study.stop_requested;
+  const stopping = active && study.stop_requested ? " (stopping)" : "";
+  $("tuning-state").textContent = `${study.space} (study ${study.id}): ${study.state}${stopping}`
+    + ` \u00b7 ${fmt(study.elapsed_s, 0)} s`;
+  const best = study.best
+    ? `best ${sig(study.best.value)} (trial ${study.best.trial})${study.best.feasible === false ? ", infeasible" : ""}`
+    : "best \u2013";
+  const defaults = study.defaults ? ` vs defaults ${sig(study.defaults.value)}` : "";
+  const progress = $("tuning-progress");
+  progress.hidden = false;
+  progress.textContent = `${study.trials_done} / ${study.trials_total} trials`
+    + (study.trials_failed ? ` (${study.trials_failed} failed)` : "")
+    + ` \u00b7 ${best}${defaults}` + (study.objective ? ` \u00b7 ${study.objective}` : "");
+  const comparison = $("tuning-comparison");
+  comparison.hidden = !study.comparison;
+  comparison.textContent = study.comparison ? comparisonText(study.comparison) : "";
+  $("tuning-load").hidden = !study.best_preset;
+  showError("tuning-error", study.state === "failed" ? `${study.space} failed: ${study.error}` : null);
+}
+
+async function followStudy() {
+  if (!tuningStudy || !tuningActive(tuningStudy)) return;
+  try {
+    showStudy(await getJson(`/api/tuning/${tuningStudy.id}`));
+  } catch (err) {
+    showError("tuning-error", `tuning: ${err.message}`);
+  } finally {
+    if (tuningStudy && tuningActive(tuningStudy)) window.setTimeout(followStudy, TUNING_POLL_MS);
+  }
+}
+
+$("tuning-start").addEventListener("click", async () => {
+  const body = {
+    space: $("tuning-space").value,
+    trials: Number($("tuning-trials").value),
+    workers: Number($("tuning-workers").value),
+  };
+  $("tuning-loaded").hidden = true;
+  try {
+    const study = await answerOf(await fetch("/api/tuning", {
+      method: "POST",
+      headers: { "content-type": "application/json" },
+      body: JSON.stringify(body),
+    }));
+    showStudy(study);
+    followStudy();
+  } catch (err) {
+    showError("tuning-error", `not started: ${err.message}`);
+  }
+});
+
+$("tuning-stop").addEventListener("click", async () => {
+  if (!tuningStudy) return;
+  try {
+    showStudy(await answerOf(await fetch(`/api/tuning/${tuningStudy.id}/stop`, { method: "POST" })));
+  } catch (err) {
+    showError("tuning-error", `stop failed: ${err.message}`);
+  }
+});
+
+$("tuning-load").addEventListener("click", async () => {
+  if (!tuningStudy) return;
+  const loaded = $("tuning-loaded");
+  loaded.hidden = true;
+  try {
+    const answer = await answerOf(await fetch(`/api/tuning/${tuningStudy.id}/load-best`, { method: "POST" }));
+    showError("tuning-error", null);
+    loaded.textContent = `loaded preset ${answer.preset} (${answer.controller} on ${answer.plant})`;
+    loaded.hidden = false;
+  } catch (err) {
+    showError("tuning-error", `not loaded: ${err.message}`);
+  }
+});
+
+loadTuning();
 
 // -- The real robot (GET /api/hardware, 404 on a simulated plant; POST /api/hardware/clear): the
 // connection, the watchdog's state and reason, and each topic's rate, age and latency.
