@@ -6,6 +6,7 @@ pool's results for the same seeds."""
 from __future__ import annotations
 
 import csv
+import math
 import json
 import textwrap
 from pathlib import Path
@@ -202,3 +203,19 @@ def test_ray_local_gives_the_process_pools_results_for_the_same_seeds(tmp_path):
 
     assert trials(tmp_path / "ray") == trials(tmp_path / "pool")
     assert ray["best"] == pool["best"]
+
+
+@pytest.mark.parametrize("aggregate, expected_extra", [("worst", 1.2 + 0.1), ("mean", 0.6 + 0.05)])
+def test_robust_tuning_scores_each_candidate_over_every_seed_and_payload(tmp_path, aggregate, expected_extra):
+    extra = f'[robust]\nseeds = [0, 1]\npayload_kg = [0.0, 1.2]\naggregate = "{aggregate}"\n'
+    text = SMALL.format(duration=6.0, extra="", timeout=120.0).replace("[objective]", extra + "[objective]")
+    space = load_space("king-louie-steps", space_file(tmp_path, text))
+    assert len(space.robust.combinations()) == 4
+    docs = [space.trial_doc({"controller.weights.alpha": 20.0}, c) for c in space.robust.combinations()]
+    assert sorted((d["seed"], d["plant"]["payload_kg"]) for d in docs) == [(0, 0.0), (0, 1.2), (1, 0.0), (1, 1.2)]
+    status = run_tuning(space, tmp_path / "out", TuneOptions(trials=3, workers=2, sampler="random", final_runs=False),
+                        evaluate=tuning_fakes.payload_sensitive)
+    defaults = status["defaults"]  # alpha = 10: 1 + log(2) on the nominal arm
+    assert defaults["value"] == pytest.approx(1.0 + math.log(2.0) + expected_extra)
+    study = optuna.load_study(study_name="softarm-tune", storage=f"sqlite:///{tmp_path / 'out' / 'study.db'}")
+    assert len(study.trials[0].user_attrs["variation_values"]) == 4

@@ -50,3 +50,14 @@ def interrupting(doc: dict, out_dir: str | None) -> dict:
         os.kill(os.getppid(), signal.SIGINT)
         time.sleep(3600)
     return _run(alpha)
+
+
+def payload_sensitive(doc: dict, out_dir: str | None) -> dict:
+    """rms = 1 + |log(alpha / 20)| + payload_kg + seed / 10: the worst variation is the
+    heaviest payload on the highest seed."""
+    alpha = _alpha(doc)
+    extra = float(doc["plant"].get("payload_kg", 0.0)) + int(doc.get("seed", 0)) / 10.0
+    run = _run(alpha)
+    for link in run["links"].values():
+        link["rms_error_deg"] += extra
+    return run
