@@ -313,14 +313,21 @@ def test_a_malformed_hardware_file_is_refused_before_connecting(tmp_path):
     [("grub", (0.4,)), ("king-louie", (0.3, -0.4, 0.5, -0.3)), ("baxter", (0.3, -0.2, 0.4, 0.5, 0.0, 0.3, 0.0))],
 )
 def test_read_gives_the_emulators_true_joint_angles(hardware, writer, plant, q0):
-    """Released away from rest, the arm swings while read() is sampled. Each angle must be
+    """Pushed off rest, the arm moves while read() is sampled. Each angle must be
     the truth at its sensors' stamps: King Louie's four trackers publish unsynchronized (as
     Vive trackers do), so an angle backed out of two poses of different stamps is off the
     truth by at most the motion of the arm between them: against the truth at the newest
     stamp, by no more than the sum over the joints of their motion over the stamps' spread
     (a tracker's orientation carries every joint above it), plus the noise."""
     emulator, hp = hardware(plant, SimConfig(initial_q_rad=q0, **NOISE))
-    writer(hp)
+    u = hp.rest_input()  # Baxter: q_des = 0, away from q0
+    if hp.info.input_kind is InputKind.PRESSURE:
+        # the pneumatic arms may have settled while the bridge connected: push them off rest
+        # now, so that they move while read() is sampled
+        n = hp.info.n_joints
+        u[:n] += 25.0
+        u[n:] = np.maximum(u[n:] - 25.0, 0.0)
+    writer(hp, u)
     tol = math.radians(0.01)
     errors, lags, spread = [], [], []
     for _ in range(40):
@@ -334,7 +341,7 @@ def test_read_gives_the_emulators_true_joint_angles(hardware, writer, plant, q0)
         errors.append(np.abs(m.q_rad - newest).max() - motion)
         lags.append(np.abs(m.q_rad - newest).max())
         spread.append(newest)
-        assert m.faults == Fault.NONE, hp.format_status()
+        assert (m.faults & ~Fault.CLAMPED_COMMAND) == Fault.NONE, hp.format_status()  # the push: rate-limited
         assert np.all(np.isfinite(m.qd_rad_s))
     moved = math.degrees(np.ptp(np.array(spread), axis=0).max())
     print(f"\n{plant}: read() vs the emulator's truth: beyond the arm's motion over its sensors' stamps by at "
@@ -350,7 +357,9 @@ def test_read_gives_the_emulators_true_joint_angles(hardware, writer, plant, q0)
     status = hp.hardware_status()
     assert status["connected"] and not status["fault"]
     for name, t in status["topics"].items():
-        assert t["rate_hz"] > 0.5 * min(emulator.stats()["topics"][name]["target_hz"], 500), (name, t)
+        # as published, capped by the hardware file's receive_hz (rosbridge's throttle_rate)
+        expected = min(emulator.stats()["topics"][name]["target_hz"], hp._receive_hz.get(name) or math.inf)
+        assert t["rate_hz"] > 0.5 * expected, (name, t)
 
 
 # -- closed loop -------------------------------------------------------------------------

@@ -125,6 +125,9 @@ class Topic(_Strict):
     name: str = Field(description="ROS topic name, e.g. /grub/pressures")
     type: str = Field(description="ROS message type, e.g. std_msgs/Float64MultiArray")
     rate_hz: Positive = Field(description="the rate it is published at, Hz (sensors: the expected rate)")
+    receive_hz: Positive | None = Field(
+        None, description="sensors: ask rosbridge for at most this rate (its throttle_rate; the robot's side "
+        "drops the rest), Hz; default: every message")
 
     @model_validator(mode="after")
     def _names(self) -> "Topic":

@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,7 +99,7 @@ def quat_from_matrix(r: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(x, y, z, w)`` of a rotation matrix, with ``w >= 0``."""
     q = pin.Quaternion(np.asarray(r, dtype=float))
     xyzw = np.array(q.coeffs(), dtype=float)  # Eigen stores x, y, z, w
-    xyzw /= np.linalg.norm(xyzw)
+    xyzw /= math.sqrt(float(xyzw @ xyzw))
     return -xyzw if xyzw[3] < 0 else xyzw
 
 
@@ -135,7 +136,10 @@ def _rotation_angle_between(v_from: np.ndarray, v_to: np.ndarray, axis: np.ndarr
     a = axis
     f = v_from - a * (a @ v_from)
     t = v_to - a * (a @ v_to)
-    return math.atan2(float(a @ np.cross(f, t)), float(f @ t))
+    # a . (f x t), written out (np.cross costs ten times more for two 3-vectors)
+    triple = (a[0] * (f[1] * t[2] - f[2] * t[1]) + a[1] * (f[2] * t[0] - f[0] * t[2])
+              + a[2] * (f[0] * t[1] - f[1] * t[0]))
+    return math.atan2(float(triple), float(f @ t))
 
 
 def _wrap(angle: float) -> float:
@@ -169,8 +173,9 @@ class Mount:
     position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    @property
+    @functools.cached_property
     def placement(self) -> pin.SE3:
+        """The sensor frame in the link frame (computed once: the mount is frozen)."""
         rot = pin.rpy.rpyToMatrix(*(float(v) for v in self.rpy_rad))
         return pin.SE3(rot, np.asarray(self.position_m, dtype=float))
 
@@ -516,7 +521,7 @@ class SensorKinematics:
             if m.name not in poses:
                 continue
             r = matrix_from_quat(poses[m.name][1])
-            if not np.all(np.isfinite(r)):
+            if not np.isfinite(r).all():
                 continue
             if calibration is not None:
                 r = r @ calibration.rotation(m.name).T
@@ -576,7 +581,7 @@ class SensorKinematics:
             if name not in poses_at_zero:
                 raise ValueError(f"calibrate_zero: no pose of sensor {name!r}")
             r = matrix_from_quat(poses_at_zero[name][1])
-            if not np.all(np.isfinite(r)):
+            if not np.isfinite(r).all():
                 raise ValueError(f"calibrate_zero: the pose of {name!r} is not finite")
             meas[name] = r
         corrections = {}

@@ -190,6 +190,9 @@ class HardwarePlant:
             self._sensors[t.name] = ("trackers", sensor, t.type, not base)
         if topics.joint_states is not None:
             self._sensors[topics.joint_states.name] = ("joint_states", None, topics.joint_states.type, True)
+        sensor_topics = [topics.pressures if self._pneumatic else None, topics.imu, topics.joint_states,
+                         *(topics.trackers or {}).values()]
+        self._receive_hz = {t.name: t.receive_hz for t in sensor_topics if t is not None and t.receive_hz}
         cmd = topics.desired_pressures if self._pneumatic else topics.joint_command
         self._commands = {cmd.name: cmd.type, topics.heartbeat.name: topics.heartbeat.type}
         self._cmd_topic_name = cmd.name
@@ -310,7 +313,9 @@ class HardwarePlant:
                     )
             self._sync_clock(ros)
             for name, (role, sensor, type_, _f) in self._sensors.items():
-                topic = roslibpy.Topic(ros, name, type_, queue_length=1)
+                hz = self._receive_hz.get(name)  # rosbridge's throttle_rate, ms between messages
+                topic = roslibpy.Topic(ros, name, type_, queue_length=1,
+                                       throttle_rate=0 if hz is None else max(1, int(round(1000.0 / hz))))
                 topic.subscribe(self._callback(name, role, sensor))
                 self._subs.append(topic)
             for name, type_ in self._commands.items():
@@ -435,7 +440,7 @@ class HardwarePlant:
                 raw = np.asarray(msg.get("data", []), dtype=float)
                 self.watchdog.message(name, recv, raw)
                 p = self.config.pressures_kpa(raw)
-                if np.all(np.isfinite(p)):
+                if np.isfinite(p).all():
                     self._p = p
                     self._p_seen = True
                     self.watchdog.pressures(recv, p)
@@ -477,13 +482,13 @@ class HardwarePlant:
             qd = np.array([float(vel[index[j]]) if j in index and index[j] < len(vel) else math.nan
                            for j in self.info.joint_names])
             self.watchdog.message(name, recv, q, stamp_local)
-            self._set_angles(t, q, qd if np.all(np.isfinite(qd)) else None)
+            self._set_angles(t, q, qd if np.isfinite(qd).all() else None)
 
     def _angles_from_poses(self, t: float) -> None:
         assert self._kin is not None
         q = self._kin.joint_angles(self._poses, self.calibration)
         complete = len(self._poses) == len(self._kin.sensor_names)
-        if complete and len(self._kin.sensor_names) > 1 and np.all(np.isfinite(q)):
+        if complete and len(self._kin.sensor_names) > 1 and np.isfinite(q).all():
             self.watchdog.position_error(t, self._position_errors(q))
         self._set_angles(t, q, None)
 

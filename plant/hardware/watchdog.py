@@ -93,6 +93,54 @@ class Cause:
         return f"{self.kind} {self.what}: {self.detail}"
 
 
+class _Band:
+    """The chamber model's values over the last ``window_s`` (the newest ``capacity``
+    at most: 512, over 0.6 s of commands and pressures at their rates), and the one
+    just before the window, so that the band covers all of it: per chamber its lowest
+    and highest value (:meth:`bounds`). A ring of preallocated rows, no allocation."""
+
+    capacity = 512
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = float(window_s)
+        self._t = np.full(self.capacity, -np.inf)
+        self._v: np.ndarray | None = None
+        self._next = 0
+
+    def clear(self) -> None:
+        self._t.fill(-np.inf)
+        self._next = 0
+
+    def add(self, t_s: float, values: np.ndarray) -> None:
+        if self._v is None or self._v.shape[1] != values.shape[0]:
+            self._v = np.zeros((self.capacity, values.shape[0]))
+        i = self._next % self.capacity
+        self._t[i] = t_s
+        self._v[i] = values
+        self._next += 1
+        self._newest = t_s
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        assert self._v is not None and self._next > 0
+        t = self._t
+        inside = t > self._newest - self.window_s
+        before = t[~inside & np.isfinite(t)]
+        if before.size:  # the value at the window's start: the newest one before it
+            inside |= t == before.max()
+        rows = self._v[inside]
+        return rows.min(axis=0), rows.max(axis=0)
+
+
+def _changed(v: np.ndarray, last: np.ndarray, both_finite: bool) -> bool:
+    """Whether ``v`` differs from ``last`` by more than round-off (``np.allclose`` with
+    rtol 1e-7, atol 1e-9, NaN equal to NaN), at a fraction of its cost."""
+    if both_finite:
+        return bool((np.abs(v - last) > 1e-9 + 1e-7 * np.abs(last)).any())
+    with np.errstate(invalid="ignore"):
+        moved = bool((np.abs(v - last) > 1e-9 + 1e-7 * np.abs(last)).any())
+    return moved or bool((np.isnan(v) != np.isnan(last)).any())
+
+
 @dataclass
 class _Topic:
     name: str
@@ -104,6 +152,7 @@ class _Topic:
     same_since_s: float | None = None  # receive time of the first of a run of identical messages
     changed_s: float | None = None  # receive time of the newest message whose numbers changed
     nan: bool = False
+    last_finite: bool = True
     count: int = 0
     recv_times: collections.deque = field(default_factory=collections.deque)  # the last _RATE_WINDOW_S
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_LATENCY_SAMPLES))
@@ -180,7 +229,7 @@ class Watchdog:
         self._position: Cause | None = None
         self._p_model: np.ndarray | None = None
         self._p_model_t: float | None = None
-        self._p_band: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self._p_band = _Band(self.limits.stale_s)
         self._u_sent: np.ndarray | None = None
         self._u_sent_t: float | None = None
         self._drive_ref: np.ndarray | None = None
@@ -220,19 +269,20 @@ class Watchdog:
         if stamp_s is not None and math.isfinite(stamp_s):
             t.latencies.append(recv_s - stamp_s)
             t.last_stamp_s = stamp_s if t.last_stamp_s is None else max(t.last_stamp_s, stamp_s)
-        t.nan = not bool(np.all(np.isfinite(v)))
+        finite = bool(np.isfinite(v).all())
+        t.nan = not finite
         if t.nan:
             self._latch(Cause("nan", topic, "non-finite values in the message", recv_s))
-        if t.last_values is not None and t.last_values.shape == v.shape and np.array_equal(t.last_values, v):
+        last = t.last_values
+        if last is not None and last.shape == v.shape and bool((v == last).all()):
             if t.same_since_s is None:
                 t.same_since_s = t.last_recv_s
         else:
             t.same_since_s = None
-            if t.last_values is not None and t.last_values.shape == v.shape and not np.allclose(
-                v, t.last_values, rtol=1e-7, atol=1e-9, equal_nan=True
-            ):  # a change that is more than round-off: the arm (or the sensor noise) moves
-                t.changed_s = recv_s
+            if last is not None and last.shape == v.shape and _changed(v, last, finite and t.last_finite):
+                t.changed_s = recv_s  # more than round-off: the arm (or the sensor noise) moves
         t.last_values = v
+        t.last_finite = finite
         t.last_recv_s = recv_s
 
     def joint_angles(self, t_s: float, q: np.ndarray) -> None:
@@ -287,7 +337,7 @@ class Watchdog:
             self._p_model_t = t_s
             self._p_band.clear()
             self._remember_model(t_s)
-            self._p_off_since = None if self._p_last is None else np.full(self._p_last.shape, np.nan)
+            self._p_off_since = None if self._p_last is None else np.full(self._p_last.shape, np.inf)
         else:
             self._advance_model(t_s)
         self._u_sent = np.asarray(u_kpa, dtype=float).copy()
@@ -296,7 +346,7 @@ class Watchdog:
     def pressures(self, t_s: float, p_kpa: np.ndarray) -> None:
         """Measured chamber pressures (kPa, input order) at ``t_s``."""
         p = np.asarray(p_kpa, dtype=float)
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             return  # the message check latched already
         self._p_last = p.copy()
         if self._u_sent_t is None or t_s - self._u_sent_t > self.command_timeout_s:
@@ -310,20 +360,20 @@ class Watchdog:
             self._p_model_t = t_s
             self._p_band.clear()
             self._remember_model(t_s)
-            self._p_off_since = np.full(p.shape, np.nan)
+            self._p_off_since = np.full(p.shape, np.inf)
             return
         self._advance_model(t_s)
-        band = np.stack([m for _, m in self._p_band])
-        lo, hi = band.min(axis=0), band.max(axis=0)
+        lo, hi = self._p_band.bounds()
         err = np.maximum(np.maximum(lo - p, p - hi), 0.0)
         off = err > self.limits.pressure_error_kpa
-        assert self._p_off_since is not None
-        self._p_off_since[~off] = np.nan
-        start = off & np.isnan(self._p_off_since)
-        self._p_off_since[start] = t_s
-        k = int(np.argmax(err))
+        since = self._p_off_since
+        assert since is not None
+        since[~off] = np.inf  # inf: on the model
+        start = off & np.isinf(since)
+        since[start] = t_s
+        k = int(err.argmax())
         self._p_worst = (float(err[k]), k)
-        long_off = off & (t_s - np.nan_to_num(self._p_off_since, nan=t_s) >= self.limits.pressure_error_s)
+        long_off = off & (t_s - since >= self.limits.pressure_error_s)
         if long_off.any():
             c = int(np.flatnonzero(long_off)[0])
             name = self.chamber_names[c] if c < len(self.chamber_names) else str(c)
@@ -352,14 +402,9 @@ class Watchdog:
         self._remember_model(t_s)
 
     def _remember_model(self, t_s: float) -> None:
-        """Keep the model's values over the last ``stale_s`` (and the one just before:
-        the band then covers the whole window)."""
-        if self._p_model is None:
-            return
-        band = self._p_band
-        band.append((t_s, self._p_model.copy()))
-        while len(band) > 1 and band[1][0] <= t_s - self.limits.stale_s:
-            band.popleft()
+        """Keep the model's value at ``t_s`` in the band of the last ``stale_s``."""
+        if self._p_model is not None:
+            self._p_band.add(t_s, self._p_model)
 
     def connection(self, connected: bool, now_s: float) -> None:
         """The rosbridge connection went up or down."""
@@ -416,7 +461,7 @@ class Watchdog:
         of the pneumatic arms, Baxter's q_des (rad). A change of more than ``threshold``
         since the last one counted is activity for the freeze check."""
         v = np.asarray(values, dtype=float)
-        if not np.all(np.isfinite(v)):
+        if not np.isfinite(v).all():
             return
         if self._drive_ref is None or self._drive_ref.shape != v.shape:
             self._drive_ref = v.copy()
