@@ -362,3 +362,38 @@ def test_clear_asks_for_data_fresher_than_half_the_limit():
         dog.message(POSE, now, np.random.default_rng(int(now * 1e3)).normal(size=7), stamp_s=now - 0.002)
         dog.message(PRESS, now, [10.0] * 4)
     assert dog.clear(clock())[0]
+
+
+def test_the_change_check_agrees_with_allclose_nan_and_inf_included():
+    """The freeze check's cheap 'moved by more than round-off' test (plant.hardware.watchdog._changed)
+    says what np.allclose(rtol=1e-7, atol=1e-9, equal_nan=True) says, on random, tiny and
+    non-finite differences."""
+    from plant.hardware.watchdog import _changed
+
+    rng = np.random.default_rng(0)
+    cases = []
+    for scale in (0.0, 1e-12, 1e-9, 1e-8, 1e-6, 1.0):
+        for _ in range(50):
+            last = rng.normal(size=7) * rng.choice([1e-3, 1.0, 1e3])
+            cases.append((last + rng.normal(size=7) * scale * (1 + np.abs(last)), last))
+    nan = np.array([np.nan, 1.0, 2.0])
+    cases += [(nan, nan.copy()), (nan, np.array([0.0, 1.0, 2.0])), (np.array([0.0, 1.0, 2.0]), nan),
+              (np.array([np.inf, 1.0]), np.array([np.inf, 1.0])), (np.array([np.inf, 1.0]), np.array([1.0, 1.0]))]
+    for v, last in cases:
+        finite = bool(np.isfinite(v).all() and np.isfinite(last).all())
+        expected = not np.allclose(v, last, rtol=1e-7, atol=1e-9, equal_nan=True)
+        assert _changed(v, last, finite) == expected, (v, last)
+
+
+def test_the_pressure_band_covers_its_window_and_the_value_before_it():
+    from plant.hardware.watchdog import _Band
+
+    band = _Band(window_s=0.05)
+    for k in range(2000):  # more rows than the ring holds: the oldest are overwritten
+        band.add(k * 0.001, np.array([float(k), -float(k)]))
+    lo, hi = band.bounds()  # t = 1.999: the window (1.949, 1.999] and the row at 1.949
+    np.testing.assert_allclose(lo, [1949.0, -1999.0])
+    np.testing.assert_allclose(hi, [1999.0, -1949.0])
+    band.clear()
+    band.add(5.0, np.array([1.0, 2.0]))
+    np.testing.assert_allclose(band.bounds()[0], [1.0, 2.0])
