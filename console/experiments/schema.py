@@ -228,8 +228,48 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def set_key(doc: dict, key: str, value: Any, what: str = "--set") -> None:
+    """Set the dotted ``key`` of an experiment document to ``value``; list items by index
+    (``controllers.0.name``), missing tables created. ``what`` starts the error messages."""
+    parts = key.split(".")
+    node: Any = doc
+    for depth, part in enumerate(parts[:-1]):
+        where = ".".join(parts[: depth + 1])
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise ExperimentError(f"{what} {key}: {where} is not an item of a list of {len(node)}")
+            node = node[int(part)]
+        else:
+            node = node.setdefault(part, {})
+            if not isinstance(node, (dict, list)):
+                raise ExperimentError(f"{what} {key}: {where} is a value, not a table")
+    last = parts[-1]
+    if isinstance(node, list):
+        if not last.isdigit() or int(last) >= len(node):
+            raise ExperimentError(f"{what} {key}: no item {last} in a list of {len(node)}")
+        node[int(last)] = value
+    else:
+        node[last] = value
+
+
+def get_key(doc: dict, key: str) -> Any:
+    """The value at the dotted ``key`` of an experiment document (as :func:`set_key`
+    addresses it), or None where there is none."""
+    node: Any = doc
+    for part in key.split("."):
+        if isinstance(node, list):
+            node = node[int(part)] if part.isdigit() and int(part) < len(node) else None
+        elif isinstance(node, dict):
+            node = node.get(part)
+        else:
+            return None
+        if node is None:
+            return None
+    return node
+
+
 def apply_overrides(doc: dict, overrides: list[str]) -> dict:
-    """Apply ``dotted.key=value`` overrides; list items by index (``controllers.0.name``)."""
+    """Apply ``dotted.key=value`` overrides (:func:`set_key`), each value TOML."""
     for item in overrides:
         key, sep, raw = item.partition("=")
         key = key.strip()
@@ -238,25 +278,7 @@ def apply_overrides(doc: dict, overrides: list[str]) -> dict:
         value = _parse_value(raw.strip())
         if isinstance(value, float) and not math.isfinite(value):
             raise ExperimentError(f"--set {key}: value must be finite, got {raw.strip()}")
-        parts = key.split(".")
-        node: Any = doc
-        for depth, part in enumerate(parts[:-1]):
-            where = ".".join(parts[: depth + 1])
-            if isinstance(node, list):
-                if not part.isdigit() or int(part) >= len(node):
-                    raise ExperimentError(f"--set {key}: {where} is not an item of a list of {len(node)}")
-                node = node[int(part)]
-            else:
-                node = node.setdefault(part, {})
-                if not isinstance(node, (dict, list)):
-                    raise ExperimentError(f"--set {key}: {where} is a value, not a table")
-        last = parts[-1]
-        if isinstance(node, list):
-            if not last.isdigit() or int(last) >= len(node):
-                raise ExperimentError(f"--set {key}: no item {last} in a list of {len(node)}")
-            node[int(last)] = value
-        else:
-            node[last] = value
+        set_key(doc, key, value)
     return doc
 
 
@@ -272,8 +294,8 @@ def describe_validation_error(err: ValidationError) -> str:
     return "; ".join(lines)
 
 
-def load_experiment(name_or_file: str | Path, overrides: list[str] | None = None) -> Experiment:
-    """A validated experiment from a shipped name or a TOML file, with overrides applied."""
+def read_experiment_doc(name_or_file: str | Path) -> tuple[dict, Path]:
+    """The TOML document of a shipped experiment name or a file, not yet validated, and its path."""
     named = named_experiments()
     path = named.get(str(name_or_file)) or Path(name_or_file)
     if not path.is_file():
@@ -281,9 +303,14 @@ def load_experiment(name_or_file: str | Path, overrides: list[str] | None = None
             f"no experiment {str(name_or_file)!r}: not a file, and not one of {', '.join(named) or 'none'}"
         )
     try:
-        doc = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text()), path
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ExperimentError(f"{path}: not valid TOML: {err}") from None
+
+
+def load_experiment(name_or_file: str | Path, overrides: list[str] | None = None) -> Experiment:
+    """A validated experiment from a shipped name or a TOML file, with overrides applied."""
+    doc, path = read_experiment_doc(name_or_file)
     doc = apply_overrides(doc, list(overrides or []))
     try:
         return Experiment.model_validate(doc)

@@ -51,9 +51,10 @@ from pydantic import ValidationError
 from console.experiments.schema import (
     Experiment,
     ExperimentError,
-    apply_overrides,
     describe_validation_error,
-    named_experiments,
+    get_key,
+    read_experiment_doc,
+    set_key,
 )
 
 __all__ = ["Param", "Objective", "Robust", "TuneSpace", "SpaceError", "load_space", "LINK_METRICS", "RUN_METRICS"]
@@ -160,13 +161,13 @@ class TuneSpace:
             if p.link is not None:
                 per_link.setdefault(p.key, {})[p.link] = v
             else:
-                _set(doc, p.key, v)
+                set_key(doc, _doc_key(p.key), v)
         for key, by_link in per_link.items():
-            current = _get(doc, key)
+            current = get_key(doc, _doc_key(key))
             base = list(current) if isinstance(current, (list, tuple)) else [current] * len(self.links)
             for link, v in by_link.items():
                 base[self.links.index(link)] = v
-            _set(doc, key, base)
+            set_key(doc, _doc_key(key), base)
         for key, v in (variation or {}).items():
             if key == "seed":
                 doc["seed"] = v
@@ -175,50 +176,15 @@ class TuneSpace:
         return doc
 
 
-def _split(key: str) -> list[str]:
-    parts = key.split(".")
-    if parts[0] == "controller":
-        return ["controllers", "0", *parts[1:]]
-    return parts
-
-
-def _get(doc: dict, key: str) -> Any:
-    node: Any = doc
-    for part in _split(key):
-        if isinstance(node, list):
-            node = node[int(part)] if part.isdigit() and int(part) < len(node) else None
-        elif isinstance(node, dict):
-            node = node.get(part)
-        else:
-            return None
-        if node is None:
-            return None
-    return node
-
-
-def _set(doc: dict, key: str, value: Any) -> None:
-    parts = _split(key)
-    node: Any = doc
-    for part in parts[:-1]:
-        node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
-    node[parts[-1]] = value
+def _doc_key(key: str) -> str:
+    """A space key as a key of the experiment document: ``controller.`` is the tuned run."""
+    return "controllers.0." + key[len("controller."):] if key.startswith("controller.") else key
 
 
 def _number(where: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise SpaceError(f"{where} must be a finite number, got {value!r}")
     return float(value)
-
-
-def _experiment_doc(name_or_file: str) -> tuple[dict, Path]:
-    named = named_experiments()
-    path = named.get(str(name_or_file)) or Path(name_or_file)
-    if not path.is_file():
-        raise SpaceError(f"no experiment {name_or_file!r}: not a file, and not one of {', '.join(named)}")
-    try:
-        return tomllib.loads(path.read_text()), path
-    except tomllib.TOMLDecodeError as err:
-        raise SpaceError(f"{path}: not valid TOML: {err}") from None
 
 
 def _select_controller(doc: dict, wanted: str | None) -> tuple[dict, str]:
@@ -347,7 +313,10 @@ def load_space(experiment: str, space_path: str | Path) -> TuneSpace:
     unknown = set(space) - _TOP_KEYS
     if unknown:
         raise SpaceError(f"{path.name}: unknown key(s) {sorted(unknown)}; known: {sorted(_TOP_KEYS)}")
-    doc, _ = _experiment_doc(experiment)
+    try:
+        doc, _ = read_experiment_doc(experiment)
+    except ExperimentError as err:
+        raise SpaceError(str(err)) from None
     run, label = _select_controller(doc, space.get("controller"))
     full = copy.deepcopy(doc)
     full["controllers"] = [run]
@@ -358,7 +327,10 @@ def load_space(experiment: str, space_path: str | Path) -> TuneSpace:
         raise SpaceError(f"trial.timeout_s must be positive, got {timeout_s:g}")
     shortened = copy.deepcopy(full)
     try:
-        apply_overrides(shortened, [f"{k}={_toml_value(v)}" for k, v in trial.items()])
+        for key, value in trial.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                raise SpaceError(f"trial.{key} must be finite, got {value}")
+            set_key(shortened, key, value, what="trial:")
         base = Experiment.model_validate(shortened)
     except ValidationError as err:
         raise SpaceError(f"trial: {describe_validation_error(err)}") from None
@@ -375,7 +347,7 @@ def load_space(experiment: str, space_path: str | Path) -> TuneSpace:
     params: list[Param] = []
     for key, spec in _parse_params(space.get("params")):
         where = f"params.{key!r}"
-        current = _get(shortened, key)
+        current = get_key(shortened, _doc_key(key))
         parts = key.split(".")
         if current is None and parts[:2] == ["controller", "weights"] and len(parts) == 3:
             current = getattr(weights, parts[2], None)
@@ -425,11 +397,3 @@ def load_space(experiment: str, space_path: str | Path) -> TuneSpace:
             except ValueError as err:  # ExperimentError included
                 raise SpaceError(f"{path.name}: a trial would not run: {err}") from None
     return out
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace('"', '\\"') + '"'
-    return repr(v) if not isinstance(v, list) else "[" + ", ".join(_toml_value(x) for x in v) + "]"

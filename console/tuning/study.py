@@ -160,14 +160,16 @@ def _summary(run: dict, links: tuple[int, ...]) -> dict:
     return {str(link): {k: v for k, v in (run.get("links") or {}).get(str(link), {}).items()} for link in links}
 
 
-def _score(results: list[dict], space: TuneSpace) -> tuple[Score | None, str | None]:
+def _score(results: list[dict], space: TuneSpace) -> tuple[Score | None, list[Score], str | None]:
+    """The trial's score over its variations, each variation's, or why there is none."""
     failed = [r for r in results if r["status"] != "ok"]
     if failed:
-        return None, failed[0]["error"]
+        return None, [], failed[0]["error"]
     try:
-        return aggregate([score_run(r["run"], space.objective, space.links) for r in results], space.robust), None
+        scores = [score_run(r["run"], space.objective, space.links) for r in results]
     except UndefinedMetric as err:
-        return None, str(err)
+        return None, [], str(err)
+    return aggregate(scores, space.robust), scores, None
 
 
 def best_trial(study) -> Any:
@@ -237,7 +239,7 @@ def run_tuning(space: TuneSpace, out_dir: Path, opts: TuneOptions, on_progress: 
             results = pool.run(tasks)
             for k, trial in enumerate(batch):
                 mine = results[k * len(combos):(k + 1) * len(combos)]
-                score, error = _score(mine, space)
+                score, scores, error = _score(mine, space)
                 walls = [r["wall_s"] for r in mine if r.get("wall_s") is not None]
                 trial.set_user_attr("wall_s", sum(walls))
                 if score is None:
@@ -249,8 +251,7 @@ def run_tuning(space: TuneSpace, out_dir: Path, opts: TuneOptions, on_progress: 
                 if space.objective.constraints:
                     trial.set_constraint("constraints", score.violation)  # TPE prefers feasible trials
                 trial.set_user_attr("links", _summary(mine[0]["run"], space.links))
-                trial.set_user_attr("variation_values", [score_run(r["run"], space.objective, space.links).value
-                                                         for r in mine])
+                trial.set_user_attr("variation_values", [v.value for v in scores])
                 study.tell(trial, score.value)
             status = study_status(study, space, opts, state, started)
             report.write_trials_csv(study, space, out_dir / "trials.csv")
