@@ -32,6 +32,7 @@ import numpy as np
 from console.goal import build_steps
 from console.runtime import Runtime
 from console.control import validate_mode
+from plant import PLANT_NAMES
 from plant.hardware.config import example_path, load_hardware_config
 from plant.hardware.emulator_process import EmulatorProcess
 from plant.hardware.plant import HardwarePlant
@@ -53,8 +54,8 @@ class BridgeBenchConfig:
     probe_writes: int = 200
 
     def __post_init__(self) -> None:
-        if self.plant not in ("grub", "king-louie", "baxter"):
-            raise ValueError(f"unknown plant {self.plant!r}: grub, king-louie or baxter")
+        if self.plant not in PLANT_NAMES:
+            raise ValueError(f"unknown plant {self.plant!r}: {', '.join(PLANT_NAMES)}")
         validate_mode(self.controller, self.plant)
         for name in ("duration_s", "warm_up_s", "hold_s"):
             v = getattr(self, name)
@@ -113,15 +114,14 @@ def _command_latency(hp: HardwarePlant, emulator: EmulatorProcess, writes: int) 
     latencies = []
     u = hp.rest_input()
     for _ in range(writes):
-        before = emulator.stats()["commands"]["received"]
+        before = emulator.last_command_perf()
         hp.write(Command(u))
         sent = hp.last_write_perf
         deadline = time.perf_counter() + 2.0
-        while emulator.stats()["commands"]["received"] <= before:
+        while (received := emulator.last_command_perf()) == before:
             if time.perf_counter() > deadline:
                 raise RuntimeError("a command did not reach the emulator within 2 s")
             time.sleep(0.0002)
-        received = emulator.last_command_perf()
         latencies.append(received - sent)
         time.sleep(0.003)
     ms = np.asarray(latencies) * 1e3

@@ -361,7 +361,7 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
         help="instead: the console's control loop on the simulator, then through rosbridge to the hardware "
         "emulator in its own process; deadlines, sensor and command latency side by side (console.bench_bridge)",
     )
-    p.add_argument("--plant", choices=("grub", "king-louie", "baxter"), help="--bridge: the robot (king-louie)")
+    p.add_argument("--plant", choices=PLANT_CHOICES, help="--bridge: the robot (king-louie)")
     p.add_argument("--controller", help="--bridge: the control mode (ct-mpc)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="--load: seconds under load (60); --bridge: seconds per phase (20)")

@@ -355,6 +355,12 @@ def validate_payload_kg(kg: object, info: PlantInfo) -> float:
     return min(validate_payload(kg, info.max_payload_kg, info.name), info.max_payload_kg)
 
 
+
+def _keepalive_of(plant: object) -> Callable[[], object] | None:
+    """The plant's ``keepalive`` (a hardware plant re-sends its held command when the loop
+    does not write), looked up once per plant rather than in every loop iteration."""
+    return getattr(plant, "keepalive", None)
+
 class Runtime:
     """A simulated plant running in real time in its own thread, in open or closed loop.
 
@@ -439,6 +445,7 @@ class Runtime:
         self._switch_lock = threading.Lock()
 
         self._sim = self._factory(plant)
+        self._keepalive = _keepalive_of(self._sim)
         self._loop = self._new_loop(self._sim, controller)
         if warm_up:
             self._loop.warm_up()
@@ -1153,6 +1160,7 @@ class Runtime:
             new_loop = self._new_loop(new_sim, mode)
             with self._sim_lock:
                 self._sim = new_sim
+                self._keepalive = _keepalive_of(new_sim)
                 self._loop = new_loop
                 self._reanchor()
                 with self._pub_lock:
@@ -1311,9 +1319,8 @@ class Runtime:
                     due = self._due_steps(now_s, dt_s)
                     to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
                 tick_now = to_tick is not None and to_tick <= due
-                keepalive = getattr(sim, "keepalive", None)
-                if keepalive is not None and not tick_now and not self._estop_engaged:
-                    keepalive()  # hardware in open loop or paused: re-send the held command each period
+                if self._keepalive is not None and not tick_now and not self._estop_engaged:
+                    self._keepalive()  # hardware in open loop or paused: re-send the held command each period
                 n = min(due, max(to_tick, 0)) if to_tick is not None else due
                 self._step_physics(sim, n)
                 if n > 0:

@@ -429,11 +429,11 @@ def test_command_latency_through_the_bridge(hardware):
     emulator, hp = hardware("king-louie")
     latencies = []
     for _ in range(100):
-        n0 = emulator.stats()["commands"]["received"]
+        before = emulator.last_command_perf()
         hp.write(Command(hp.rest_input()))
         sent = hp.last_write_perf
-        _wait_for(lambda: emulator.stats()["commands"]["received"] > n0, 2.0, "the command")
-        latencies.append(emulator.last_command_perf() - sent)
+        _wait_for(lambda: emulator.last_command_perf() != before, 2.0, "the command")
+        latencies.append(emulator.last_command_perf() - sent)  # the only writer: this command's arrival
         time.sleep(PERIOD_S)
     lat_ms = np.array(latencies) * 1e3
     print(f"\ncommand latency through rosbridge: p50 {np.median(lat_ms):.2f} ms, p95 "

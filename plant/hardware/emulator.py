@@ -462,6 +462,20 @@ class HardwareEmulator:
                 return history[j][1].copy()
         return None
 
+    def sim_u(self) -> np.ndarray:
+        """The input the simulated valves apply now (desired pressures, kPa / q_des, rad)."""
+        with self._lock:
+            return self.sim.u
+
+    def sim_state(self) -> np.ndarray:
+        """The simulator's state ``[q, qd, p]`` now."""
+        with self._lock:
+            return self.sim.state
+
+    def last_command_perf(self) -> float | None:
+        """``time.perf_counter()`` when the newest command arrived (None before one)."""
+        return self._commands["last_perf"]
+
     # -- faults -----------------------------------------------------------------------
     def inject(self, fault: dict) -> dict:
         """Inject one fault; returns it as stored (with an ``id``).

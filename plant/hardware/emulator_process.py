@@ -67,15 +67,13 @@ class _EmulatorService:
         self._emulator.clear_faults()
 
     def sim_u(self) -> np.ndarray:
-        with self._emulator._lock:
-            return self._emulator.sim.u
+        return self._emulator.sim_u()
 
     def sim_state(self) -> np.ndarray:
-        with self._emulator._lock:
-            return self._emulator.sim.state
+        return self._emulator.sim_state()
 
     def last_command_perf(self) -> float | None:
-        return self._emulator._commands["last_perf"]
+        return self._emulator.last_command_perf()
 
     def stop(self) -> None:
         self._emulator.stop()
@@ -180,15 +178,15 @@ class EmulatorProcess:
         self._call("clear_faults")
 
     def sim_u(self) -> np.ndarray:
-        """The input the simulated valves apply now (desired pressures, kPa / q_des, rad)."""
+        """:meth:`HardwareEmulator.sim_u`."""
         return self._call("sim_u")
 
     def sim_state(self) -> np.ndarray:
-        """The simulator's state ``[q, qd, p]`` now."""
+        """:meth:`HardwareEmulator.sim_state`."""
         return self._call("sim_state")
 
     def last_command_perf(self) -> float | None:
-        """``time.perf_counter()`` when the newest command arrived (None before one)."""
+        """:meth:`HardwareEmulator.last_command_perf` (the same clock as this process's)."""
         return self._call("last_command_perf")
 
     def stop(self) -> None:

@@ -61,7 +61,7 @@ import numpy as np
 
 from plant.catalog import load_model
 from plant.hardware.config import HardwareConfig
-from plant.hardware.kinematics import SensorKinematics, VelocityFilter, ZeroCalibration
+from plant.hardware.kinematics import SensorKinematics, VelocityFilter, ZeroCalibration, matrix_from_quat
 from plant.hardware.watchdog import Cause, Watchdog, WatchdogLimits
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo, WriteStatus
 
@@ -224,11 +224,10 @@ class HardwarePlant:
         self._q_t: float | None = None  # local time of the newest angles
         self._p = np.zeros(2 * n if self._pneumatic else 0)
         self._p_seen = False
-        self._poses_needed = frozenset(topics.trackers) if topics.trackers else frozenset()
-        self._unsolved: set[str] = set()
+        self._unsolved: set[str] = set()  # trackers with a pose newer than the angles
         self._unsolved_since = 0.0
-        self._frame_s = 1.0 / self._angle_rate_hz()
-        self._vel = VelocityFilter(1.0 / self._angle_rate_hz(), min(_VELOCITY_CUTOFF_HZ, 0.4 * self._angle_rate_hz()))
+        self._frame_s = 1.0 / self._angle_rate_hz()  # the sensors' sample period
+        self._vel = VelocityFilter(self._frame_s, min(_VELOCITY_CUTOFF_HZ, 0.4 / self._frame_s))
         self._vel_t: float | None = None
         # commands
         self._u = np.asarray(m.rest_input(), dtype=float).copy()  # what the robot was last sent
@@ -460,7 +459,7 @@ class HardwarePlant:
                 if not self._unsolved:
                     self._unsolved_since = recv
                 self._unsolved.add(sensor)
-                if len(self._unsolved) == len(self._poses_needed) or recv - self._unsolved_since >= self._frame_s:
+                if len(self._unsolved) == len(self._kin.sensor_names) or recv - self._unsolved_since >= self._frame_s:
                     self._unsolved.clear()
                     self._angles_from_poses(t)
                 return
@@ -497,8 +496,6 @@ class HardwarePlant:
         assert self._kin is not None
         predicted = self._kin.poses(q)
         ref = self._kin.sensor_names[0]
-        from plant.hardware.kinematics import matrix_from_quat
-
         r_meas = matrix_from_quat(self._poses[ref][1])
         r_pred = matrix_from_quat(predicted[ref][1])
         if self.calibration is not None:
