@@ -110,13 +110,7 @@ function showPayload(kg) {
 async function setPayload(lb) {
   const error = $("payload-error");
   try {
-    const response = await fetch("/api/payload", {
-      method: "PUT",
-      headers: { "content-type": "application/json" },
-      body: JSON.stringify({ lb }),
-    });
-    const body = await response.json();
-    if (!response.ok) throw new Error(body.detail || `HTTP ${response.status}`);
+    const body = await sendJson("PUT", "/api/payload", { lb });
     error.hidden = true;
     error.textContent = "";
     showPayload(body.payload_kg);
@@ -142,13 +136,7 @@ function showEstop(estop) {
 async function postEstop(path, body) {
   const error = $("estop-error");
   try {
-    const response = await fetch(path, {
-      method: "POST",
-      headers: { "content-type": "application/json" },
-      body: body === undefined ? undefined : JSON.stringify(body),
-    });
-    const answer = await response.json();
-    if (!response.ok) throw new Error(answer.detail || `HTTP ${response.status}`);
+    const answer = await sendJson("POST", path, body);
     error.hidden = true;
     error.textContent = "";
     showEstop(answer);
@@ -241,6 +229,15 @@ function showRecordingsError(message) {
   const error = $("recordings-error");
   error.hidden = !message;
   error.textContent = message || "";
+}
+
+// A JSON request (body undefined: none); its answer, or an Error with the server's detail.
+async function sendJson(method, url, body) {
+  return answerOf(await fetch(url, {
+    method,
+    headers: { "content-type": "application/json" },
+    body: body === undefined ? undefined : JSON.stringify(body),
+  }));
 }
 
 async function answerOf(response) {
@@ -460,11 +457,7 @@ $("experiment-run").addEventListener("click", async () => {
   const name = $("experiment-name").value;
   const overrides = $("experiment-set").value.split(/[\s;]+/).filter(Boolean);
   try {
-    const job = await answerOf(await fetch(`/api/experiments/${encodeURIComponent(name)}`, {
-      method: "POST",
-      headers: { "content-type": "application/json" },
-      body: JSON.stringify({ set: overrides }),
-    }));
+    const job = await sendJson("POST", `/api/experiments/${encodeURIComponent(name)}`, { set: overrides });
     showJob(job);
     followJob();
   } catch (err) {
@@ -568,11 +561,7 @@ $("tuning-start").addEventListener("click", async () => {
   };
   $("tuning-loaded").hidden = true;
   try {
-    const study = await answerOf(await fetch("/api/tuning", {
-      method: "POST",
-      headers: { "content-type": "application/json" },
-      body: JSON.stringify(body),
-    }));
+    const study = await sendJson("POST", "/api/tuning", body);
     showStudy(study);
     followStudy();
   } catch (err) {
