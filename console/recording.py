@@ -289,8 +289,12 @@ def recording_metrics(path: Path) -> dict:
         raise RecordingError(f"{path}: no {' and no '.join(missing)} series; cannot compute step metrics")
     t_ns, q_deg = _joined(series["plant/q_deg"])
     t_goal_ns, goal_deg = _joined(series["goal/q_deg"])
-    if not np.array_equal(t_ns, t_goal_ns) or q_deg.shape != goal_deg.shape:
+    # a writer killed between the two series' last chunks leaves one of them longer: keep
+    # the rows both have (the shorter timeline must be the start of the longer one)
+    n = min(len(t_ns), len(t_goal_ns))
+    if not np.array_equal(t_ns[:n], t_goal_ns[:n]) or q_deg.shape[1:] != goal_deg.shape[1:]:
         raise RecordingError(f"{path}: plant/q_deg and goal/q_deg are not sampled together")
+    t_ns, q_deg, goal_deg = t_ns[:n], q_deg[:n], goal_deg[:n]
     return {**summary, **series_metrics(t_ns, q_deg, goal_deg, names.get("plant/q_deg", []))}
 
 

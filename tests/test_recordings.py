@@ -135,3 +135,33 @@ def test_missing_and_empty_directories(tmp_path: Path) -> None:
     result = _cli("list", str(tmp_path))
     assert result.returncode == 0
     assert result.stdout.strip() == f"no recordings (.rrd) under {tmp_path}"
+
+
+def test_a_writer_killed_between_two_series_leaves_metrics_of_the_rows_both_have(
+    experiment_dir: Path, monkeypatch
+) -> None:
+    """A SIGKILL between the last chunks of plant/q_deg and goal/q_deg leaves the angle
+    series longer: the metrics are those of the common rows; series that disagree on
+    their sample times are still refused."""
+    import console.recording as recording
+
+    path = experiment_dir / json.loads((experiment_dir / "metrics.json").read_text())["runs"][0]["recording"]
+    read = recording._read_chunks
+    whole = recording_metrics(path)
+
+    def cut(drop_goal_rows: int, shift: bool = False):
+        def reader(p):
+            meta, series, names = read(p)
+            t, v = recording._joined(series["goal/q_deg"])
+            series = {**series, "goal/q_deg": [(t[:-drop_goal_rows] + (1 if shift else 0), v[:-drop_goal_rows])]}
+            return meta, series, names
+        return reader
+
+    monkeypatch.setattr(recording, "_read_chunks", cut(1))
+    cut_off = recording_metrics(path)
+    assert cut_off["links"].keys() == whole["links"].keys()
+    for link in whole["links"]:  # one sample fewer than 600: the RMS hardly moves
+        assert cut_off["links"][link]["rms_error_deg"] == pytest.approx(whole["links"][link]["rms_error_deg"], rel=1e-2)
+    monkeypatch.setattr(recording, "_read_chunks", cut(1, shift=True))
+    with pytest.raises(RecordingError, match="not sampled together"):
+        recording_metrics(path)
