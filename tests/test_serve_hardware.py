@@ -26,11 +26,13 @@ from test_browser import chromium  # noqa: F401 (a fixture)
 from plant.hardware.config import example_path, load_hardware_config
 from plant.hardware.emulator_process import EmulatorProcess
 
-# The console, the emulator and Chromium share 2 cores here: give the watchdog and the robot's
-# heartbeat timeout room for a stall of the console's process (the robots' defaults are 50 ms
-# and 100 ms; a 110 ms stall was seen here, and the robot rightly vented).
-STALE_S = 0.25
-HEARTBEAT_TIMEOUT_S = 0.5
+# The console, the emulator and Chromium share 2 cores here (in the full suite, beside pytest):
+# give the watchdog and the robot's heartbeat timeout room for a stall (the robots' defaults are
+# 50 ms and 100 ms; stalls of 110 ms and, as Chromium opened the page in a loaded run, 274 ms were
+# seen here, and the watchdog rightly latched). The watchdog's timing has its own tests
+# (test_hardware_plant, test_hardware_watchdog); this one is about the console showing it.
+STALE_S = 1.0
+HEARTBEAT_TIMEOUT_S = 2.0
 
 
 def hardware_file(tmp_path: Path, port: int) -> Path:
