@@ -722,13 +722,17 @@ class Viewer:
                         initial_value=_on_step(value, f.slider_min, f.slider_max, f.slider_step),
                         hint=f.description,
                     )
-                    slider.on_update(self._gain_callback(view.serial, f, j))
+                    slider.on_update(self._gain_callback(view, f, j))
                     sliders[(f.name, j)] = slider
         return sliders
 
-    def _gain_callback(self, serial: int, gain: GainField, joint: int) -> Callable[[viser.GuiEvent], None]:
-        """A callback that queues one joint's value of one gain; :meth:`_apply_gain_edits` applies
-        it once the slider has been let go (validated by the schema then)."""
+    def _gain_callback(self, view: _PlantView, gain: GainField, joint: int) -> Callable[[viser.GuiEvent], None]:
+        """A callback that queues one joint's value of one gain in ``view``; :meth:`_apply_gain_edits`
+        applies it once the slider has been let go (validated by the schema then).
+
+        It queues into the view it was made for, not ``self._view``: that is set only once the
+        whole view is built, and an edit made while the later folders were still being added was
+        dropped (the operator's slider moved, the gain did not)."""
 
         def on_update(event: viser.GuiEvent) -> None:
             if event.client is None:  # moved by the viewer to follow the runtime
@@ -736,9 +740,6 @@ class Viewer:
             if not self._guard(event, lambda: getattr(self._runtime.weights, gain.name)[joint]):
                 return
             self._touches.touch(event.target)
-            view = self._view
-            if view is None or view.serial != serial:
-                return
             with self._gains_lock:
                 view.pending_gains[(gain.name, joint)] = (float(event.target.value), time.monotonic())
 

@@ -165,3 +165,38 @@ def test_the_step_chart_shows_the_control_rate_achieved_at_the_charts_times() ->
     assert rate[0] == pytest.approx(300.0) and rate[-1] == pytest.approx(250.0)
     assert np.all(np.diff(rate) <= 0)  # interpolated between the samples
     assert np.all(np.isnan(step_data(h, 300.0)[3]))  # no samples yet: nothing drawn
+
+
+def test_a_gain_slider_moved_while_the_panel_is_still_being_built_reaches_the_controller() -> None:
+    """An operator who moves a weight slider as soon as it shows, while the viewer is still
+    adding the later folders (adaptation, command, plots: long on a loaded machine), gets the
+    gain. The edit used to be dropped because the view was not current yet (CI saw it)."""
+    from conftest import wait_until
+    from console.viewer import Viewer
+
+    class Client:
+        def add_notification(self, *_args, **_kw) -> None:
+            pass
+
+    with Runtime("grub", warm_up=False) as rt:
+        viewer = Viewer(rt, port=0)
+        add_gain_sliders = viewer._add_gain_sliders
+        moved_to: list[float] = []
+
+        def add_and_move(view):
+            sliders = add_gain_sliders(view)
+            alpha = sliders[("alpha", 0)]
+            alpha.value = alpha.max  # what the browser shows; then the client's update event:
+            for callback in alpha._impl.update_cb:
+                callback(viser.GuiEvent(client=Client(), client_id=1, target=alpha))
+            moved_to.append(alpha.max)
+            return sliders
+
+        viewer._add_gain_sliders = add_and_move
+        viewer.start()
+        try:
+            wait_until(lambda: moved_to, "the gain sliders", timeout_s=60)
+            assert moved_to[0] != rt.weights.alpha[0]  # a real change
+            wait_until(lambda: rt.weights.alpha[0] == pytest.approx(moved_to[0]), "the new alpha", timeout_s=30)
+        finally:
+            viewer.stop()
