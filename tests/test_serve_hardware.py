@@ -120,7 +120,7 @@ def test_the_console_drives_the_emulated_grub_and_its_watchdog_vents_on_a_droppe
         emulator.inject({"fault": "drop", "topic": "/grub/imu"})
         latched = wait_until(lambda: (s := get(f"{api}/api/hardware"))["fault"] and s, "the watchdog", 10)
         assert "imu" in latched["reason"]
-        wait_for_state(page, "FAULT", 10_000)
+        wait_for_state(page, "FAULT", 30_000)  # the page polls; a loaded run saw it take over 10 s
         page.locator("#status-panel").screenshot(path=str(artifacts_dir / "hardware-fault.png"))
         page.close()
         wait_until(lambda: get(f"{api}/api/hardware")["commands"]["last"] == [0.0, 0.0], "the vent", 10)

@@ -170,13 +170,15 @@ def test_an_interrupted_study_resumes_without_repeating_finished_trials(tmp_path
     cut_off = [t.params["controller.weights.alpha"] for t in study.trials
                if t.state == optuna.trial.TrialState.RUNNING]
     assert len(finished) == 2 and len(cut_off) == 2  # the first batch told, the second cut off
-    status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # the same command again
+    before = [float(x) for x in log.read_text().split()]  # the cut-off batch's second worker may not
+    status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # have started (loaded machine)
     assert status["state"] == "done" and status["trials_done"] == 8 and status["trials_failed"] == 0
-    calls = [float(x) for x in log.read_text().split()]
+    after = [float(x) for x in log.read_text().split()][len(before):]
+    assert len(after) == 8 - len(finished)
     for alpha in finished.values():
-        assert calls.count(alpha) == 1  # finished before the interruption: not run again
+        assert alpha in before and alpha not in after  # finished before the interruption: not run again
     for alpha in cut_off:
-        assert calls.count(alpha) >= 2  # cut off: run again with the same parameters
+        assert after.count(alpha) == 1  # cut off: run again, once, with the same parameters
     study = optuna.load_study(study_name="softarm-tune", storage=f"sqlite:///{out / 'study.db'}")
     again = {t.number: t.params["controller.weights.alpha"] for t in study.trials if t.number in finished}
     assert again == finished
