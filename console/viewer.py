@@ -215,7 +215,6 @@ class _AdaptationWidgets:
     last_plot_s: float = 0.0
     last_files_s: float = 0.0
     last_theta_t_s: float = -1.0
-    synced_law: str = ""  # the runtime's law when the dropdown last followed it
 
 
 @dataclass
@@ -316,28 +315,66 @@ def _take_released(pending: dict, lock: threading.Lock) -> dict | None:
     return edits
 
 
-class _UserTouches:
-    """When the operator last moved each input (the viewer's own updates do not count).
+_UNSEEN = object()  # an input whose shown value the follower does not know
 
-    An input moved less than ``_USER_GRACE_S`` ago is not pulled back to the
-    runtime's value: the operator's callback may not have reached the runtime yet.
+
+class _InputFollower:
+    """Moves the inputs to follow the runtime's values when those change elsewhere (the
+    controller, the REST API, a preset, a reset), and leaves the operator's edits alone.
+
+    viser takes an operator's edit on its event loop (the handle's value is set there) and
+    runs the input's callback later, in a thread pool; the callback reads the handle's value.
+    An input written back to the runtime's value in between loses the edit: the callback
+    then sees the old value and does nothing (a loaded CI run lost a controller switch so).
+    So an input is written only when the runtime's value has changed since the input last
+    showed it (on the edge, not on the level), and not within ``_USER_GRACE_S`` of the
+    operator moving it (the callback may not have reached the runtime yet). The viewer's
+    own writes are recorded with :meth:`shown` / :meth:`show`; an edit the runtime refused
+    is put back by :meth:`resync`.
     """
 
     def __init__(self) -> None:
-        self._last_s: dict[int, float] = {}
+        self._touched_s: dict[int, float] = {}
+        self._shown: dict[int, object] = {}
 
     def touch(self, handle: object) -> None:
-        self._last_s[id(handle)] = time.monotonic()
+        """The operator moved ``handle`` just now."""
+        self._touched_s[id(handle)] = time.monotonic()
 
     def recent(self, handle: object) -> bool:
-        return time.monotonic() - self._last_s.get(id(handle), -math.inf) < _USER_GRACE_S
+        return time.monotonic() - self._touched_s.get(id(handle), -math.inf) < _USER_GRACE_S
 
-    def sync_slider(self, slider: viser.GuiSliderHandle, target: float) -> None:
-        """Move ``slider`` to ``target`` unless it is there or the operator just moved it."""
+    def shown(self, handle: object, value: object) -> None:
+        """``handle`` shows the runtime's ``value`` (an input just built with it)."""
+        self._shown[id(handle)] = value
+
+    def show(self, handle: viser.GuiInputHandle, value: object) -> None:
+        """Write the runtime's ``value`` into ``handle`` now (an edit refused in its callback)."""
+        self._shown[id(handle)] = value
+        handle.value = value
+
+    def resync(self, handle: object) -> None:
+        """Show the runtime's value at the next refresh, changed or not (an edit refused later)."""
+        self._shown.pop(id(handle), None)
+
+    def _changed(self, handle: object, value: object) -> bool:
+        """Whether the runtime's ``value`` is news for ``handle`` (recorded as shown if so)."""
+        key = id(handle)
+        if self._shown.get(key, _UNSEEN) == value or self.recent(handle):
+            return False
+        self._shown[key] = value
+        return True
+
+    def follow(self, handle: viser.GuiInputHandle, value: object) -> None:
+        """Write ``value``, the runtime's, into ``handle`` if it changed since last shown."""
+        if self._changed(handle, value) and handle.value != value:
+            handle.value = value
+
+    def follow_slider(self, slider: viser.GuiSliderHandle, target: float) -> None:
+        """:meth:`follow` for a slider: ``target`` as the slider can show it (on its step)."""
         target = _on_step(target, slider.min, slider.max, slider.step)
-        if abs(slider.value - target) <= 0.5 * slider.step or self.recent(slider):
-            return
-        slider.value = target
+        if self._changed(slider, target) and abs(slider.value - target) > 0.5 * slider.step:
+            slider.value = target
 
 
 class Viewer:
@@ -389,7 +426,7 @@ class Viewer:
         self._command_lock = threading.Lock()  # slider callbacks' read-modify-write of u
         self._gains_lock = threading.Lock()  # gain slider callbacks' read-modify-write of the weights
         self._adaptive_lock = threading.Lock()  # adaptive slider edits waiting to be applied
-        self._touches = _UserTouches()
+        self._follower = _InputFollower()
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -471,6 +508,7 @@ class Viewer:
                 initial_value=self._runtime.controller,
                 hint="open-loop: the Command sliders; otherwise the controller follows the Goal",
             )
+            self._follower.shown(self._controller_dropdown, self._runtime.controller)
             self._controller_status = server.gui.add_markdown("starting...")
 
         @self._plant_dropdown.on_update
@@ -489,7 +527,7 @@ class Viewer:
         def _(event: viser.GuiEvent) -> None:
             if event.client is None or not self._guard(event, lambda: self._runtime.controller):
                 return  # following the runtime, or a view-only client
-            self._touches.touch(event.target)
+            self._follower.touch(event.target)
             name = event.target.value
             if name == self._runtime.controller:
                 return
@@ -497,6 +535,7 @@ class Viewer:
                 self._runtime.set_controller(name)
             except ValueError as err:
                 self._notify(event, "Controller not switched", str(err))
+                self._follower.show(event.target, self._runtime.controller)
 
         @reset.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -713,15 +752,12 @@ class Viewer:
         for j, name in enumerate(info.joint_names):
             with server.gui.add_folder(f"J{j + 1} {name}", expand_by_default=j == 0):
                 for f in fields:
-                    value = float(getattr(weights, f.name)[j])
+                    value = _on_step(float(getattr(weights, f.name)[j]), f.slider_min, f.slider_max, f.slider_step)
                     slider = server.gui.add_slider(
-                        f.name,
-                        min=f.slider_min,
-                        max=f.slider_max,
-                        step=f.slider_step,
-                        initial_value=_on_step(value, f.slider_min, f.slider_max, f.slider_step),
+                        f.name, min=f.slider_min, max=f.slider_max, step=f.slider_step, initial_value=value,
                         hint=f.description,
                     )
+                    self._follower.shown(slider, value)
                     slider.on_update(self._gain_callback(view, f, j))
                     sliders[(f.name, j)] = slider
         return sliders
@@ -739,7 +775,7 @@ class Viewer:
                 return
             if not self._guard(event, lambda: getattr(self._runtime.weights, gain.name)[joint]):
                 return
-            self._touches.touch(event.target)
+            self._follower.touch(event.target)
             with self._gains_lock:
                 view.pending_gains[(gain.name, joint)] = (float(event.target.value), time.monotonic())
 
@@ -762,6 +798,8 @@ class Viewer:
             self._runtime.patch_weights(patch)
         except ValueError as err:
             logger.warning("gains refused: %s", err)
+            for key in edits:
+                self._follower.resync(view.gain_sliders[key])
             for client in self._clients():
                 client.add_notification("Gain refused", str(err), auto_close_seconds=5.0, color="red")
 
@@ -778,6 +816,7 @@ class Viewer:
             "Adaptive law", ADAPTIVE_LAWS, initial_value=runtime.law or "none",
             hint="switched live on the running adaptive controller; theta is kept",
         )
+        self._follower.shown(law, runtime.law or "none")
         status = server.gui.add_markdown("starting...")
         name = server.gui.add_text("Theta file name", "", hint="optional; empty: the time now")
         save = server.gui.add_button("Save theta", icon=viser.Icon.DEVICE_FLOPPY)
@@ -811,14 +850,14 @@ class Viewer:
         def _(event: viser.GuiEvent) -> None:
             if event.client is None or not self._guard(event, lambda: self._runtime.law or "none"):
                 return  # following the runtime, or a view-only client
-            self._touches.touch(event.target)
+            self._follower.touch(event.target)
             if self._runtime.snapshot().plant_serial != view.serial or event.target.value == self._runtime.law:
                 return
             try:
                 self._runtime.set_law(event.target.value)
             except (ValueError, AdaptiveInactiveError) as err:
                 self._notify(event, "Law not switched", str(err))
-                event.target.value = self._runtime.law or "none"  # show what runs
+                self._follower.show(event.target, self._runtime.law or "none")  # show what runs
 
         @save.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -867,8 +906,9 @@ class Viewer:
         lo, hi, step = gain.slider_min, gain.slider_max, gain.slider_step
         if value > hi:
             hi = float(10 ** math.ceil(math.log10(2.0 * value)))
-        slider = server.gui.add_slider(label, min=lo, max=hi, step=step, initial_value=_on_step(value, lo, hi, step),
-                                       hint=gain.description)
+        value = _on_step(value, lo, hi, step)
+        slider = server.gui.add_slider(label, min=lo, max=hi, step=step, initial_value=value, hint=gain.description)
+        self._follower.shown(slider, value)
         key = (gain.name, *where)
         widgets.sliders[key] = slider
 
@@ -878,7 +918,7 @@ class Viewer:
                 return
             if not self._guard(event, lambda: _adaptive_gain_value(self._runtime.adaptive_gains, key)):
                 return
-            self._touches.touch(event.target)
+            self._follower.touch(event.target)
             with self._adaptive_lock:
                 widgets.pending[key] = (float(event.target.value), time.monotonic())
 
@@ -906,6 +946,8 @@ class Viewer:
             self._runtime.patch_adaptive_gains(patch)
         except ValueError as err:
             logger.warning("adaptive gains refused: %s", err)
+            for key in edits:
+                self._follower.resync(widgets.sliders[key])
             for client in self._clients():
                 client.add_notification("Adaptive gain refused", str(err), auto_close_seconds=5.0, color="red")
 
@@ -956,14 +998,7 @@ class Viewer:
         if status != widgets.last_status:
             widgets.status.content = status
             widgets.last_status = status
-        # Follow the law when it changes elsewhere (the API), and only then: writing
-        # the dropdown on every refresh could undo an operator's pick that viser has
-        # taken but whose handler has not run yet (the handler reads the handle's value).
-        shown = law or "none"
-        if shown != widgets.synced_law:
-            widgets.synced_law = shown
-            if widgets.law.value != shown and not self._touches.recent(widgets.law):
-                widgets.law.value = shown
+        self._follower.follow(widgets.law, law or "none")
         now = time.monotonic()
         if now - widgets.last_files_s > _THETA_FILES_PERIOD_S:
             widgets.last_files_s = now
@@ -984,7 +1019,7 @@ class Viewer:
                 value = value[i]
             elif name in ("gamma", "sigma"):
                 value = value[i][j]
-            self._touches.sync_slider(slider, float(value))
+            self._follower.follow_slider(slider, float(value))
         if widgets.plots and now - widgets.last_plot_s > _THETA_PLOT_PERIOD_S:
             widgets.last_plot_s = now
             history = self._runtime.theta_history()
@@ -1020,15 +1055,12 @@ class Viewer:
             # 1e-4 of a round value snaps to it; the callback clips to the limit).
             lo = math.ceil(float(info.u_min[i]) * scale * 10.0 - 1e-3) / 10.0
             hi = math.floor(float(info.u_max[i]) * scale * 10.0 + 1e-3) / 10.0
+            value = _on_step(float(snap.u[i]) * scale, lo, hi, 0.5)
             slider = server.gui.add_slider(
-                labels[i],
-                min=lo,
-                max=hi,
-                step=0.5,
-                initial_value=_on_step(float(snap.u[i]) * scale, lo, hi, 0.5),
-                hint=f"open-loop input {info.input_names[i]}, {lo:g} .. {hi:g}",
-                disabled=closed,
+                labels[i], min=lo, max=hi, step=0.5, initial_value=value,
+                hint=f"open-loop input {info.input_names[i]}, {lo:g} .. {hi:g}", disabled=closed,
             )
+            self._follower.shown(slider, value)
             slider.on_update(self._slider_callback(snap.plant_serial, i, scale))
             sliders[i] = slider
         return [sliders[i] for i in range(info.n_inputs)]
@@ -1041,7 +1073,7 @@ class Viewer:
                 return
             if not self._guard(event, lambda: self._runtime.snapshot().u[index] * scale):
                 return
-            self._touches.touch(event.target)
+            self._follower.touch(event.target)
             # viser runs callbacks in a thread pool: serialize the read-modify-write
             # so two sliders moved together do not undo each other.
             with self._command_lock:
@@ -1055,6 +1087,7 @@ class Viewer:
                     self._runtime.set_command(u)
                 except (ValueError, ControllerActiveError) as err:
                     self._notify(event, "Command refused", str(err))
+                    self._follower.resync(event.target)
 
         return on_update
 
@@ -1131,7 +1164,7 @@ class Viewer:
             value = revert()
             if isinstance(target, viser.GuiSliderHandle):
                 value = _on_step(float(value), target.min, target.max, target.step)
-            target.value = value
+            self._follower.show(target, value)
         logger.info("view-only client %s: change refused", event.client_id)
         if event.client is not None:
             event.client.add_notification(
@@ -1269,7 +1302,7 @@ class Viewer:
         modes = tuple(self._runtime.controller_names)  # the Grub's estimators are the Grub's only
         if dropdown is not None and tuple(dropdown.options) != modes:
             dropdown.options = modes
-            dropdown.value = self._runtime.controller
+            self._follower.show(dropdown, self._runtime.controller)
         self._build_plant_view(snap)
 
     def _update_scene(self, snap: Snapshot, *, force: bool = False) -> None:
@@ -1320,8 +1353,8 @@ class Viewer:
         if self._controller_status is not None:
             self._controller_status.content = _controller_status(snap.control)
         dropdown = self._controller_dropdown
-        if dropdown is not None and dropdown.value != mode and not self._touches.recent(dropdown):
-            dropdown.value = mode
+        if dropdown is not None:
+            self._follower.follow(dropdown, mode)
         if view.goal is not None:
             self._update_goal_widgets(view, view.goal, snap.measurement.t_s)
         if view.adaptation is not None:
@@ -1405,7 +1438,7 @@ class Viewer:
         for slider, u_i in zip(view.sliders, snap.u):
             if slider.disabled != closed:
                 slider.disabled = closed
-            self._touches.sync_slider(slider, float(u_i) * scale)
+            self._follower.follow_slider(slider, float(u_i) * scale)
 
     def _sync_gains(self, view: _PlantView) -> None:
         """Follow gains set elsewhere (REST API, a preset); a slider with an edit waiting stays put."""
@@ -1417,4 +1450,4 @@ class Viewer:
                 continue
             values = getattr(weights, name, None)
             if values is not None and joint < len(values):
-                self._touches.sync_slider(slider, float(values[joint]))
+                self._follower.follow_slider(slider, float(values[joint]))

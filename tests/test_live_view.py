@@ -200,3 +200,57 @@ def test_a_gain_slider_moved_while_the_panel_is_still_being_built_reaches_the_co
             wait_until(lambda: rt.weights.alpha[0] == pytest.approx(moved_to[0]), "the new alpha", timeout_s=30)
         finally:
             viewer.stop()
+
+
+@pytest.mark.parametrize("widget", ["controller dropdown", "gain slider"])
+def test_an_operators_edit_survives_a_refresh_between_viser_taking_it_and_its_callback(widget) -> None:
+    """viser sets the handle's value on its event loop and runs the callback later, in a thread
+    pool; the callback reads the handle's value. The viewer's refresh in between (it follows the
+    runtime's values) must not write the old value back: the edit would be lost (a loaded CI run
+    lost a switch to mrac-mpc so)."""
+    import time
+
+    from conftest import wait_until
+    from console.viewer import Viewer
+
+    class Client:
+        def add_notification(self, *_args, **_kw) -> None:
+            pass
+
+    with Runtime("grub", warm_up=False) as rt:
+        viewer = Viewer(rt, port=0, gui_rate_hz=50.0)
+        viewer.start()
+        try:
+            view = wait_until(lambda: viewer._view, "the plant's view", timeout_s=60)
+            if widget == "controller dropdown":
+                handle = viewer._controller_dropdown
+                edit, elsewhere = rt.controller_names[-1], rt.controller  # there, and back by the API
+                assert edit not in (rt.controller, "open-loop")
+
+                def applied() -> bool:
+                    return rt.controller == edit
+
+                def set_elsewhere() -> None:
+                    rt.set_controller(elsewhere)
+            else:
+                handle = view.gain_sliders[("alpha", 0)]
+                edit, elsewhere = handle.max, 5.0
+                assert rt.weights.alpha[0] != edit
+
+                def applied() -> bool:
+                    return rt.weights.alpha[0] == pytest.approx(edit)
+
+                def set_elsewhere() -> None:
+                    rt.patch_weights({"alpha": [elsewhere]})
+            handle.value = edit  # what viser does with the client's message (callbacks: client None)
+            time.sleep(0.3)  # refreshes at 50 Hz before the thread pool runs the callback
+            assert handle.value == edit
+            for callback in handle._impl.update_cb:
+                callback(viser.GuiEvent(client=Client(), client_id=1, target=handle))
+            wait_until(applied, f"the {widget}'s edit to reach the runtime", timeout_s=30)
+            time.sleep(0.8)  # past the grace: the input shows the edit, and follows the runtime again
+            assert handle.value == edit
+            set_elsewhere()
+            wait_until(lambda: handle.value == elsewhere, f"the {widget} to follow a change made elsewhere")
+        finally:
+            viewer.stop()
