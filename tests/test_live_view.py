@@ -167,16 +167,19 @@ def test_the_step_chart_shows_the_control_rate_achieved_at_the_charts_times() ->
     assert np.all(np.isnan(step_data(h, 300.0)[3]))  # no samples yet: nothing drawn
 
 
+class SilentClient:
+    """A viser client as the viewer's callbacks see it: notifications go nowhere."""
+
+    def add_notification(self, *_args, **_kw) -> None:
+        pass
+
+
 def test_a_gain_slider_moved_while_the_panel_is_still_being_built_reaches_the_controller() -> None:
     """An operator who moves a weight slider as soon as it shows, while the viewer is still
     adding the later folders (adaptation, command, plots: long on a loaded machine), gets the
     gain. The edit used to be dropped because the view was not current yet (CI saw it)."""
     from conftest import wait_until
     from console.viewer import Viewer
-
-    class Client:
-        def add_notification(self, *_args, **_kw) -> None:
-            pass
 
     with Runtime("grub", warm_up=False) as rt:
         viewer = Viewer(rt, port=0)
@@ -188,7 +191,7 @@ def test_a_gain_slider_moved_while_the_panel_is_still_being_built_reaches_the_co
             alpha = sliders[("alpha", 0)]
             alpha.value = alpha.max  # what the browser shows; then the client's update event:
             for callback in alpha._impl.update_cb:
-                callback(viser.GuiEvent(client=Client(), client_id=1, target=alpha))
+                callback(viser.GuiEvent(client=SilentClient(), client_id=1, target=alpha))
             moved_to.append(alpha.max)
             return sliders
 
@@ -212,10 +215,6 @@ def test_an_operators_edit_survives_a_refresh_between_viser_taking_it_and_its_ca
 
     from conftest import wait_until
     from console.viewer import Viewer
-
-    class Client:
-        def add_notification(self, *_args, **_kw) -> None:
-            pass
 
     with Runtime("grub", warm_up=False) as rt:
         viewer = Viewer(rt, port=0, gui_rate_hz=50.0)
@@ -246,7 +245,7 @@ def test_an_operators_edit_survives_a_refresh_between_viser_taking_it_and_its_ca
             time.sleep(0.3)  # refreshes at 50 Hz before the thread pool runs the callback
             assert handle.value == edit
             for callback in handle._impl.update_cb:
-                callback(viser.GuiEvent(client=Client(), client_id=1, target=handle))
+                callback(viser.GuiEvent(client=SilentClient(), client_id=1, target=handle))
             wait_until(applied, f"the {widget}'s edit to reach the runtime", timeout_s=30)
             time.sleep(0.8)  # past the grace: the input shows the edit, and follows the runtime again
             assert handle.value == edit

@@ -170,8 +170,9 @@ def test_an_interrupted_study_resumes_without_repeating_finished_trials(tmp_path
     cut_off = [t.params["controller.weights.alpha"] for t in study.trials
                if t.state == optuna.trial.TrialState.RUNNING]
     assert len(finished) == 2 and len(cut_off) == 2  # the first batch told, the second cut off
-    before = [float(x) for x in log.read_text().split()]  # the cut-off batch's second worker may not
-    status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # have started (loaded machine)
+    # the calls before the resume: the cut-off batch's second trial may not have started (loaded machine)
+    before = [float(x) for x in log.read_text().split()]
+    status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # the same command again
     assert status["state"] == "done" and status["trials_done"] == 8 and status["trials_failed"] == 0
     after = [float(x) for x in log.read_text().split()][len(before):]
     assert len(after) == 8 - len(finished)
