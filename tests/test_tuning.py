@@ -172,6 +172,7 @@ def test_an_interrupted_study_resumes_without_repeating_finished_trials(tmp_path
     assert len(finished) == 2 and len(cut_off) == 2  # the first batch told, the second cut off
     # the calls before the resume: the cut-off batch's second trial may not have started (loaded machine)
     before = [float(x) for x in log.read_text().split()]
+    monkeypatch.setenv("SOFTARM_TEST_TUNING_RESUMED", "1")  # the fake's trials return from now on
     status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # the same command again
     assert status["state"] == "done" and status["trials_done"] == 8 and status["trials_failed"] == 0
     after = [float(x) for x in log.read_text().split()][len(before):]

@@ -40,14 +40,22 @@ def misbehaving(doc: dict, out_dir: str | None) -> dict:
 
 
 def interrupting(doc: dict, out_dir: str | None) -> dict:
-    """The third call presses Ctrl-C in the study's process (once) and never returns."""
+    """In the first run, the trials after the first two (the second batch) never return, and
+    the first of them to start presses Ctrl-C in the study's process; in the resumed run
+    ($SOFTARM_TEST_TUNING_RESUMED set) every call returns. The marker file is created
+    exclusively: two workers that start together cannot both miss the press (a count of the
+    calls read after both had logged did, in CI) nor both press."""
     alpha = _alpha(doc)
     _log(alpha)
-    marker = Path(os.environ["SOFTARM_TEST_TUNING_LOG"] + ".interrupted")
+    if os.environ.get("SOFTARM_TEST_TUNING_RESUMED"):
+        return _run(alpha)
     calls = Path(os.environ["SOFTARM_TEST_TUNING_LOG"]).read_text().split()
-    if len(calls) == 3 and not marker.exists():
-        marker.write_text("once")
-        os.kill(os.getppid(), signal.SIGINT)
+    if len(calls) > 2:
+        try:
+            os.close(os.open(os.environ["SOFTARM_TEST_TUNING_LOG"] + ".interrupted", os.O_CREAT | os.O_EXCL))
+            os.kill(os.getppid(), signal.SIGINT)
+        except FileExistsError:
+            pass  # the other worker of the batch pressed it
         time.sleep(3600)
     return _run(alpha)
 
