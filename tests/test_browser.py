@@ -100,10 +100,11 @@ def choose(frame, label: str, option: str) -> None:
     frame.get_by_role("option", name=option, exact=True).click()
 
 
-def open_console(chromium, served):
-    """The operator page with the embedded viser view loaded; returns (page, viser frame)."""
+def open_console(chromium, served, height: int = 900):
+    """The operator page (``height`` px tall) with the embedded viser view loaded; returns
+    (page, viser frame)."""
     console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
-    page = chromium.new_page(viewport={"width": 1400, "height": 900})
+    page = chromium.new_page(viewport={"width": 1400, "height": height})
     page.goto(console_url)
     page.wait_for_function("document.getElementById('viser').src.startsWith('http')")
     return page, page.frame_locator("iframe#viser")

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from conftest import wait_until
-from test_browser import chromium, get_json  # noqa: F401 (chromium: a fixture)
+from test_browser import chromium, get_json, open_console  # noqa: F401 (chromium: a fixture)
 
 pytestmark = pytest.mark.browser
 
@@ -20,10 +20,8 @@ pytestmark = pytest.mark.browser
 def test_operator_pauses_the_run_and_runs_an_experiment_from_the_page(chromium, start_serve, artifacts_dir: Path) -> None:  # noqa: F811
     with start_serve("--plant", "king-louie") as served:
         api = served.base_url
-        console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
-        page = chromium.new_page(viewport={"width": 1400, "height": 1400})
+        page, _frame = open_console(chromium, served, height=1400)
         try:
-            page.goto(console_url)
             page.locator("#run-pause").click(timeout=30_000)
             wait_until(lambda: get_json(f"{api}/api/run")["paused"], "the pause")
             page.locator("#run-state", has_text="paused").wait_for(timeout=10_000)

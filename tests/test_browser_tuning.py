@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from test_browser import chromium, get_json  # noqa: F401 (chromium: a fixture)
+from test_browser import chromium, get_json, open_console  # noqa: F401 (chromium: a fixture)
 
 pytestmark = pytest.mark.browser
 
@@ -19,10 +19,8 @@ pytestmark = pytest.mark.browser
 def test_operator_tunes_from_the_page_and_loads_the_best_preset(chromium, start_serve, artifacts_dir: Path) -> None:  # noqa: F811
     with start_serve("--plant", "king-louie") as served:
         api = served.base_url
-        console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
-        page = chromium.new_page(viewport={"width": 1400, "height": 1600})
+        page, _frame = open_console(chromium, served, height=1600)
         try:
-            page.goto(console_url)
             page.locator("#tuning-space").select_option("king-louie-steps", timeout=30_000)
             page.locator("#tuning-trials").fill("3")
             page.locator("#tuning-workers").fill("1")
