@@ -3,9 +3,11 @@
 In the spirit of ros2_control's hardware interface: a plant is read and
 written, never called back. ``read()`` returns a :class:`Measurement`,
 ``write()`` takes a :class:`Command` and returns a :class:`WriteStatus`
-instead of raising, so the control loop never dies of a bad command. A plant
-also describes itself with a :class:`PlantInfo` (joint names, limits, input
-limits, the URDF for the viewer).
+instead of raising, so the control loop never dies of a bad command;
+``write_safe_state()`` is the one way to put a plant in its safe state at once
+(the e-stop's command, past every rate limiter). A plant also describes itself
+with a :class:`PlantInfo` (joint names, limits, input limits, the URDF for the
+viewer).
 
 Units are SI with pressures in kPa gauge; names carry units where a value
 crosses a boundary.
@@ -156,4 +158,13 @@ class Plant(Protocol):
         """Hold ``command`` until the next write. Never raises; a NaN/inf command
         is rejected (the previous input is kept) and an out-of-range one is
         clamped to ``info.u_min .. info.u_max``."""
+        ...
+
+    def write_safe_state(self) -> WriteStatus:
+        """Write the plant's safe state now, past every rate limiter: 0 kPa on every
+        chamber of a pneumatic arm; Baxter: q_des held at the last measured position from
+        before any sample the watchdog refused (clipped to the input limits). The hold is
+        taken once: calls repeated while the e-stop holds write the same safe state, and
+        the next :meth:`write` of a valid command releases it (a rejected one keeps the
+        safe state). Never raises; ``applied`` is the safe input."""
         ...

@@ -9,8 +9,10 @@ chamber pressure saturation and a valve flow-rate limit.
 
 Integration is RK4 at ``dt_s`` (1 ms) with the written command held between
 writes (a zero-order hold, as the real 1 kHz pressure loop does); a command
-takes effect at the next physics step. Given the same seed and the same
-sequence of calls, the trajectory is bit-for-bit the same.
+takes effect at the next physics step. ``write_safe_state`` writes the safe
+input: 0 kPa on every chamber, or Baxter's q_des at the q of the last read.
+Given the same seed and the same sequence of calls, the trajectory is bit-for-bit
+the same.
 
 The simulator owns no thread and no clock: the console advances it.
 """
@@ -183,6 +185,8 @@ class SimulatedPlant:
         self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             [(self.t_s, self._x.copy())], maxlen=self._latency_steps + 1
         )
+        self._measured_q = self._x[m.n_joints : 2 * m.n_joints].copy()  # q of the last read (Baxter's hold)
+        self._safe_u: np.ndarray | None = None  # the safe input while write_safe_state holds it
         self._apply_due_events()
 
     # -- the plant interface ------------------------------------------------
@@ -204,6 +208,7 @@ class SimulatedPlant:
         else:
             pp = pm = np.zeros(0)
         faults, self._pending_faults = self._pending_faults, Fault.NONE
+        self._measured_q = q.copy()
         return Measurement(t_s=t, q_rad=q, qd_rad_s=qd, p_plus_kpa=pp, p_minus_kpa=pm, faults=faults)
 
     def write(self, command: Command) -> WriteStatus:
@@ -227,7 +232,25 @@ class SimulatedPlant:
             message = "command clamped to the input limits"
             self._pending_faults |= faults
         self._u = clamped
+        self._safe_u = None
         return WriteStatus(ok=True, applied=clamped.copy(), faults=faults, message=message)
+
+    def write_safe_state(self) -> WriteStatus:
+        """Hold the safe input from the next physics step on: 0 kPa on every chamber
+        (clipped to the input limits), or Baxter's q_des at the q of the last
+        :meth:`read` (its sensors: with their noise and latency; the input held when
+        that q is not finite), clipped to the input limits. Taken once: repeated calls
+        hold the same input until a :meth:`write` is accepted. The valves' flow limit
+        still acts (physics); no command path is slowed here."""
+        if self._safe_u is None:
+            if self._pneumatic:
+                target = np.zeros(self.info.n_inputs)
+            else:
+                q = self._measured_q
+                target = q if q.shape == (self.info.n_inputs,) and np.all(np.isfinite(q)) else self._u
+            self._safe_u = np.clip(target, self.info.u_min, self.info.u_max)
+        self._u = self._safe_u.copy()
+        return WriteStatus(ok=True, applied=self._u.copy(), message="safe state")
 
     def _reject(self, message: str) -> WriteStatus:
         self._pending_faults |= Fault.REJECTED_COMMAND

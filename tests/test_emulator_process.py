@@ -42,6 +42,7 @@ def test_it_serves_the_robot_in_another_process_and_answers_for_it():
         emu.clear_faults()
         assert emu.stats()["faults"] == []
         assert emu.last_command_perf() is None  # nobody has commanded it
+        assert emu.commands_after(0.0, None) == []  # and its command log says so
     deadline = time.monotonic() + 5.0
     while _alive(pid) and time.monotonic() < deadline:
         time.sleep(0.05)

@@ -292,6 +292,28 @@ def test_baxter_joint_command_moves_the_named_joint(start_emulator, connect):
     np.testing.assert_allclose(emulator.sim.u[1:], 0.0)  # the joints not named keep their command
 
 
+def test_the_robot_logs_every_command_with_its_arrival_time_and_heartbeat(start_emulator, connect):
+    emulator = start_emulator("grub")
+    config = emulator.config
+    ros = connect(emulator)
+    heartbeat = roslibpy.Topic(ros, config.topics.heartbeat.name, "std_msgs/UInt32")
+    desired = roslibpy.Topic(ros, config.topics.desired_pressures.name, "std_msgs/Float64MultiArray")
+    t0 = time.perf_counter()
+    for k in range(1, 4):  # as the bridge sends them: the heartbeat, then its command
+        heartbeat.publish(roslibpy.Message({"data": k}))
+        desired.publish(roslibpy.Message({"data": [10.0 * k, 5.0]}))
+    desired.publish(roslibpy.Message({"data": [1.0, 2.0, 3.0]}))  # malformed: logged, not applied
+    _wait_for(lambda: len(emulator.commands_after(t0, None)) == 4, 5.0, "four commands in the log")
+    log = emulator.commands_after(t0, None)
+    assert [c["heartbeat"] for c in log] == [1, 2, 3, 3]
+    assert [c["u"] for c in log] == [[10.0, 5.0], [20.0, 5.0], [30.0, 5.0], None]
+    assert [c["applied"] for c in log] == [True, True, True, False]
+    arrivals = [c["perf_s"] for c in log]
+    assert t0 < arrivals[0] and arrivals == sorted(arrivals) and arrivals[-1] <= time.perf_counter()
+    assert emulator.commands_after(arrivals[0]) == log[1:2]  # the first one after a time
+    assert emulator.commands_after(arrivals[-1], None) == []
+
+
 def test_a_malformed_command_is_rejected_and_the_input_kept(start_emulator, connect):
     emulator = start_emulator("grub")
     ros = connect(emulator)
@@ -402,6 +424,27 @@ def test_jump_offsets_one_pose_once(start_emulator, connect):
     assert emulator.stats()["faults"] == []  # a one-off jump is spent
 
 
+def test_jump_offsets_one_joint_angle_once(start_emulator, connect):
+    emulator = start_emulator("baxter")
+    topic = emulator.config.topics.joint_states
+    ros = connect(emulator)
+    recorder = Recorder()
+    recorder.subscribe(ros, topic.name, topic.type)
+    _wait_subscribed(emulator, recorder, [topic.name])
+    recorder.clear()
+    emulator.inject({"fault": "jump", "topic": topic.name, "joint": "right_e1", "offset_rad": 0.7})
+    _wait_for(lambda: emulator.stats()["faults"] == [] and recorder.count(topic.name) > 10, 5.0,
+              "the jump to be spent and more messages")
+    errors = np.array([np.asarray(m["position"]) - emulator.truth(m["header"]["stamp"])
+                       for _, m in recorder.get(topic.name)])
+    jumped = np.flatnonzero(np.abs(errors).max(axis=1) > 1e-9)
+    assert len(jumped) == 1, errors
+    expected = np.zeros(7)
+    expected[emulator.info.joint_names.index("right_e1")] = 0.7
+    np.testing.assert_allclose(errors[jumped[0]], expected, atol=1e-9)
+    np.testing.assert_allclose(emulator.sim.state[:14], 0.0, atol=1e-9)  # a glitch of the sensor: the arm is still
+
+
 def test_leak_bleeds_a_chamber(start_emulator, connect):
     emulator = start_emulator("grub")
     config = emulator.config
@@ -473,6 +516,9 @@ def test_bad_faults_are_refused_with_what_is_wrong(start_emulator):
         emulator.inject({"fault": "leak", "chamber": 7})
     with pytest.raises(ValueError, match="not a pose topic"):
         emulator.inject({"fault": "jump", "topic": "/grub/imu"})
+    baxter = start_emulator("baxter")
+    with pytest.raises(ValueError, match="unknown joint 'right_knee'"):
+        baxter.inject({"fault": "jump", "topic": baxter.config.topics.joint_states.name, "joint": "right_knee"})
     with pytest.raises(ValueError, match="duration_s must be positive"):
         emulator.inject({"fault": "drop", "topic": "/grub/imu", "duration_s": -1})
     assert emulator.stats()["faults"] == []

@@ -271,3 +271,31 @@ def test_advance_to_keeps_plant_time_on_the_controller_clock() -> None:
         sim.advance_to(k / 300.0)
         assert k / 300.0 - sim.dt_s < sim.t_s <= k / 300.0 + 1e-12
     assert sim.t_s == pytest.approx(1.0)
+
+
+def test_the_safe_state_vents_every_chamber_at_once_and_holds_until_a_write() -> None:
+    sim = SimulatedPlant.create("king-louie")
+    sim.write(Command(np.full(8, 90.0)))
+    sim.advance(0.5)
+    p_before = sim.state[8:]
+    status = sim.write_safe_state()
+    assert status.ok and np.all(status.applied == 0.0) and np.all(sim.u == 0.0)
+    sim.advance(0.05)
+    assert np.all(sim.state[8:] < p_before)  # venting from the very next step
+    assert np.all(sim.write_safe_state().applied == 0.0)
+    assert sim.write(Command(np.full(8, 40.0))).ok and np.all(sim.u == 40.0)  # a write releases it
+
+
+def test_baxters_safe_state_holds_the_last_measured_q_clipped_to_the_input_limits() -> None:
+    sim = SimulatedPlant.create("baxter")
+    q0 = np.array([0.3, -0.2, 0.4, 0.5, 0.0, 0.3, 0.0])
+    q0[0] = sim.info.u_max[0] + 0.2  # past its input limit (only a simulator starts there)
+    sim = SimulatedPlant.create("baxter", config=SimConfig(initial_q_rad=tuple(q0)))
+    measured = sim.read().q_rad
+    held = sim.write_safe_state().applied
+    np.testing.assert_array_equal(held, np.clip(measured, sim.info.u_min, sim.info.u_max))
+    assert held[0] == sim.info.u_max[0]
+    sim.advance(0.2)
+    assert np.abs(sim.read().q_rad - held).max() > 0.01  # the arm moves on (toward it): the hold stays
+    np.testing.assert_array_equal(sim.write_safe_state().applied, held)
+    np.testing.assert_array_equal(sim.u, held)

@@ -13,14 +13,16 @@ tested end to end without a robot and without ROS:
   angles: the bridge must solve for the angles), Baxter's ``sensor_msgs/JointState``;
 * it applies the desired pressures (``std_msgs/Float64MultiArray``, kPa, in the order
   of ``PlantInfo.input_names``) or Baxter's joint command through
-  :meth:`SimulatedPlant.write`, as the valves / the robot's low level would;
+  :meth:`SimulatedPlant.write`, as the valves / the robot's low level would, and keeps
+  the last :data:`COMMAND_LOG_LENGTH` of them with their arrival times
+  (:meth:`HardwareEmulator.commands_after`: what did the robot receive after time T);
 * it watches the heartbeat (``std_msgs/UInt32``) as the robot's watchdog would: once
   heartbeats have started, one older than ``safety.heartbeat_timeout_s`` is reported
   (log, :meth:`HardwareEmulator.stats`) and puts the robot in its ``safety.safe_state``
   (the pneumatic arms vent, Baxter holds) until the heartbeat resumes;
 * it injects faults on request (:meth:`HardwareEmulator.inject`, or a JSON string
-  published on ``/emulator/fault``): drop a topic, freeze it, jump a pose, leak a
-  chamber, delay messages, NaN values. The simulator has no leak hook; a leak is
+  published on ``/emulator/fault``): drop a topic, freeze it, jump a pose or a joint
+  angle, leak a chamber, delay messages, NaN values. The simulator has no leak hook; a leak is
   emulated by bleeding the chamber's commanded pressure by ``leak * p / beta`` every
   physics step, which is exactly an extra ``-leak * p`` in its pressure dynamics
   (Eq 3.12) as long as the bled command stays within the valve range.
@@ -66,6 +68,7 @@ if TYPE_CHECKING:
     from plant.hardware.config import HardwareConfig
 
 __all__ = [
+    "COMMAND_LOG_LENGTH",
     "DEFAULT_MAX_PUBLISH_HZ",
     "FAULT_TOPIC",
     "FAULT_KINDS",
@@ -99,6 +102,9 @@ _HISTORY_S = 10.0  # how long truth() remembers the true joint angles
 _STATUS_LEVELS = {"none": 0, "error": 1, "warning": 2, "info": 3}
 _GRAVITY_M_S2 = 9.80665
 _CLIENT_QUEUE = 1000  # messages waiting per client before the oldest is dropped
+
+COMMAND_LOG_LENGTH = 4096
+"""Commands :meth:`HardwareEmulator.commands_after` remembers (the newest; 13 s at 300 Hz)."""
 
 
 class EmulatorError(RuntimeError):
@@ -283,6 +289,10 @@ class HardwareEmulator:
         self._overruns = 0
         self._errors_sent = 0
         self._commands = {"received": 0, "rejected": 0, "last_perf": None, "last_message": ""}
+        # (arrival perf_counter, heartbeat value before it, input asked for or None, applied)
+        self._command_log: collections.deque[tuple[float, int | None, tuple[float, ...] | None, bool]] = (
+            collections.deque(maxlen=COMMAND_LOG_LENGTH))
+        self._command_log_lock = threading.Lock()
         self._heartbeat = {"received": 0, "last_value": None, "last_perf": None, "stale": False,
                            "stale_events": 0, "out_of_order": 0}
 
@@ -468,13 +478,37 @@ class HardwareEmulator:
             return self.sim.u
 
     def sim_state(self) -> np.ndarray:
-        """The simulator's state ``[q, qd, p]`` now."""
+        """The simulator's true state now: ``[qd, q, p+, p-]`` (Eq 3.14; Baxter ``[qd, q]``)."""
         with self._lock:
             return self.sim.state
 
     def last_command_perf(self) -> float | None:
         """``time.perf_counter()`` when the newest command arrived (None before one)."""
         return self._commands["last_perf"]
+
+    def commands_after(self, perf_s: float, limit: int | None = 1) -> list[dict]:
+        """The desired-pressure / joint-command messages that arrived after ``perf_s``
+        (``time.perf_counter()``, the same system-wide monotonic clock in every process on
+        Linux), oldest first, at most ``limit`` (None: all the log still holds, the newest
+        :data:`COMMAND_LOG_LENGTH`). Each is ``{"perf_s", "heartbeat", "u", "applied"}``:
+        its arrival time, the heartbeat value received just before it (the bridge sends
+        one with every command, so it numbers the commands in the order sent), the input
+        it asked for in the order of ``PlantInfo.input_names`` (None: not decodable, or
+        refused undecoded while the heartbeat was stale) and whether the robot applied it.
+        """
+        with self._command_log_lock:
+            log = list(self._command_log)
+        first = len(log)
+        while first > 0 and log[first - 1][0] > perf_s:  # arrivals are in order: scan back from the newest
+            first -= 1
+        picked = log[first:] if limit is None else log[first:first + int(limit)]
+        return [{"perf_s": t, "heartbeat": hb, "u": None if u is None else list(u), "applied": ok}
+                for t, hb, u, ok in picked]
+
+    def _log_command(self, perf_s: float, u: np.ndarray | None, applied: bool) -> None:
+        entry = (perf_s, self._heartbeat["last_value"], None if u is None else tuple(float(v) for v in u), applied)
+        with self._command_log_lock:
+            self._command_log.append(entry)
 
     # -- faults -----------------------------------------------------------------------
     def inject(self, fault: dict) -> dict:
@@ -484,8 +518,10 @@ class HardwareEmulator:
 
         * ``drop``: ``topic``; the topic stops publishing.
         * ``freeze``: ``topic``; the topic repeats its last message (fresh stamps).
-        * ``jump``: ``topic`` (a pose topic), ``offset_m`` [dx, dy, dz]; the next
-          message carries the offset (with ``duration_s``: every message until then).
+        * ``jump``: ``topic`` (a pose topic), ``offset_m`` [dx, dy, dz]; or ``topic``
+          (Baxter's joint states), ``joint`` (a joint name or index, default the first)
+          and ``offset_rad`` (default 0.7, 40 deg): the next message carries the offset
+          (with ``duration_s``: every message until then); the arm itself does not move.
         * ``leak``: ``chamber`` (an input name such as ``"grub_joint/p_des_plus"`` or
           an index into ``PlantInfo.input_names``), ``leak_1_s`` (default 2.0): the
           chamber loses ``leak_1_s * p`` kPa/s on top of its valve dynamics.
@@ -532,12 +568,21 @@ class HardwareEmulator:
                 )
             stored["topic"] = topic
             if kind == "jump":
-                if self._sensor_topics[topic].role != "trackers":
-                    raise ValueError(f"jump: {topic} is not a pose topic")
-                offset = np.asarray(fault.get("offset_m", [0.1, 0.0, 0.0]), dtype=float).reshape(-1)
-                if offset.size != 3 or not np.all(np.isfinite(offset)):
-                    raise ValueError(f"jump: offset_m must be 3 finite numbers, got {fault.get('offset_m')!r}")
-                stored["offset_m"] = offset.tolist()
+                role = self._sensor_topics[topic].role
+                if role == "trackers":
+                    offset = np.asarray(fault.get("offset_m", [0.1, 0.0, 0.0]), dtype=float).reshape(-1)
+                    if offset.size != 3 or not np.all(np.isfinite(offset)):
+                        raise ValueError(f"jump: offset_m must be 3 finite numbers, got {fault.get('offset_m')!r}")
+                    stored["offset_m"] = offset.tolist()
+                elif role == "joint_states":
+                    stored["joint"] = self._joint_index(fault.get("joint", 0))
+                    offset_rad = fault.get("offset_rad", 0.7)
+                    if isinstance(offset_rad, bool) or not isinstance(offset_rad, (int, float)) \
+                            or not math.isfinite(offset_rad):
+                        raise ValueError(f"jump: offset_rad must be a finite number, got {offset_rad!r}")
+                    stored["offset_rad"] = float(offset_rad)
+                else:
+                    raise ValueError(f"jump: {topic} is not a pose topic or a joint-state topic")
                 stored["pending"] = True
             if kind == "delay":
                 delay = float(fault.get("delay_s", 0.1))
@@ -560,6 +605,14 @@ class HardwareEmulator:
         with self._lock:
             self._faults.clear()
             self._update_leaks()
+
+    def _joint_index(self, joint: Any) -> int:
+        names = self.info.joint_names
+        if isinstance(joint, int) and not isinstance(joint, bool) and 0 <= joint < len(names):
+            return joint
+        if isinstance(joint, str) and joint in names:
+            return names.index(joint)
+        raise ValueError(f"jump: unknown joint {joint!r}; give an index 0..{len(names) - 1} or one of {names}")
 
     def _chamber_index(self, chamber: Any) -> int:
         names = self.info.input_names
@@ -887,20 +940,27 @@ class HardwareEmulator:
                 LOGGER.warning("heartbeat on %s is back (value %d): commands are taken again", topic, value)
                 hb["stale"] = False
             return
+        arrived = time.perf_counter()
         self._commands["received"] += 1
-        self._commands["last_perf"] = time.perf_counter()
+        self._commands["last_perf"] = arrived
         if self._heartbeat["stale"]:
             self._commands["rejected"] += 1
             self._commands["last_message"] = "refused: heartbeat stale, robot in its safe state"
+            self._log_command(arrived, None, False)
             raise _ProtocolError(
                 f"{topic}: refused, the heartbeat is stale and the robot is in its safe state "
                 f"({self.safe_state}); commands are taken again once the heartbeat resumes"
             )
-        u = self._command_vector(role, topic, msg)
+        try:
+            u = self._command_vector(role, topic, msg)
+        except _ProtocolError:
+            self._log_command(arrived, None, False)
+            raise
         with self._lock:
             status = self.sim.write(Command(u))
             if status.ok:
                 self._u_cmd = status.applied
+        self._log_command(arrived, u, status.ok)
         self._commands["last_message"] = status.message
         if not status.ok:
             self._commands["rejected"] += 1
@@ -1009,9 +1069,12 @@ class HardwareEmulator:
         for f in faults:
             if f["fault"] == "jump" and (f.get("pending") or f["duration_s"] is not None):
                 msg = json.loads(json.dumps(msg))
-                pos = msg["pose"]["position"]
-                for axis, d in zip("xyz", f["offset_m"]):
-                    pos[axis] += d
+                if "offset_rad" in f:  # a joint angle
+                    msg["position"][f["joint"]] += f["offset_rad"]
+                else:
+                    pos = msg["pose"]["position"]
+                    for axis, d in zip("xyz", f["offset_m"]):
+                        pos[axis] += d
                 if f.get("pending"):
                     f["pending"] = False
                     if f["duration_s"] is None:

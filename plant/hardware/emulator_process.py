@@ -13,7 +13,7 @@ simulator's state, as method calls over a local pipe (``multiprocessing``'s mana
         plant = HardwarePlant(config_pointed_at(emu.port))
         emu.inject({"fault": "drop", "topic": "/king_louie/hand/pose"})
 
-Times it returns (``last_command_perf``) are ``time.perf_counter`` of the emulator's
+Times it takes and returns (``last_command_perf``, ``commands_after``) are ``time.perf_counter`` of the emulator's
 process, which on Linux is the same system-wide monotonic clock as the caller's.
 """
 
@@ -74,6 +74,9 @@ class _EmulatorService:
 
     def last_command_perf(self) -> float | None:
         return self._emulator.last_command_perf()
+
+    def commands_after(self, perf_s: float, limit: int | None = 1) -> list[dict]:
+        return self._emulator.commands_after(perf_s, limit)
 
     def stop(self) -> None:
         self._emulator.stop()
@@ -188,6 +191,11 @@ class EmulatorProcess:
     def last_command_perf(self) -> float | None:
         """:meth:`HardwareEmulator.last_command_perf` (the same clock as this process's)."""
         return self._call("last_command_perf")
+
+    def commands_after(self, perf_s: float, limit: int | None = 1) -> list[dict]:
+        """:meth:`HardwareEmulator.commands_after`: the commands the robot received after
+        ``perf_s``, this process's ``time.perf_counter()`` (the same clock as the emulator's)."""
+        return self._call("commands_after", perf_s, limit)
 
     def stop(self) -> None:
         """Stop the emulator and its process (idempotent)."""

@@ -15,19 +15,30 @@ unchanged through a plant factory:
 - :meth:`read` returns the newest decoded sample as a :class:`Measurement` whose
   ``t_s`` is the plant's own clock (below); it never raises: a lost, stale,
   frozen, NaN or jumping sensor is a fault in ``Measurement.faults`` (and the
-  last good angles are held, with zero velocity for a joint without a fresh one);
+  last finite angles are held, with zero velocity for a joint without a fresh one).
+  After a jump, read() reports the jumped sample as it came (flagged SENSOR_JUMP:
+  the sensors said so), but nothing the watchdog refused is ever held: see the
+  safe state below;
 - :meth:`write` publishes the desired pressures (clamped to the input limits and
   ``[0, safety.max_pressure_kpa]``, and changing at most
   ``safety.max_pressure_rate_kpa_s`` on the wall clock) or Baxter's
   ``JointCommand`` (POSITION_MODE), and the heartbeat counter, +1 per write;
+- :meth:`write_safe_state` (the operator's e-stop, :mod:`console.runtime`) publishes
+  the safe state at once with its heartbeat, past the rate limiter: every chamber
+  0 kPa, Baxter's q_des held. While it holds, every call (and :meth:`keepalive`)
+  sends the same safe state; the next valid :meth:`write` releases it, rate-limited
+  from what the chambers hold then (they refill at ``max_pressure_rate_kpa_s``);
 - the watchdog (:mod:`plant.hardware.watchdog`) is fed every message as it arrives
   and checked at every read and write. The moment it latches, the configured safe
   state goes out (``vent``: every chamber 0 kPa, not rate-limited; ``hold``: Baxter's
-  q_des at the last good measured q): at once from roslibpy's thread for a NaN, a
+  q_des at the position it last accepted, the pressures last sent on a pneumatic
+  arm): at once from roslibpy's thread for a NaN, a
   jump or a pressure fault, at the next read or write for a stale or frozen topic
   (the console reads every 1 ms physics step and writes every control period).
   From then on every write sends the safe state instead of the command, until
-  :meth:`clear_fault` succeeds, which it does only once the cause is gone. If the
+  :meth:`clear_fault` succeeds, which it does only once the cause is gone. The hold
+  position is the newest sample taken while the watchdog was not latched: the sample
+  that latches it (a 40 deg jump, a NaN) and every one after it are never held. If the
   console's loop itself stalls, the robot's heartbeat watchdog
   (``safety.heartbeat_timeout_s``) takes over; :meth:`keepalive` is for a loop that
   does not write every control period (open loop, paused).
@@ -219,7 +230,8 @@ class HardwarePlant:
         self._poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._pose_stamps: dict[str, float] = {}
         self._q = np.full(n, np.nan)  # newest angles (NaN: unknown)
-        self._q_good = np.zeros(n)  # last finite angle per joint
+        self._q_good = np.zeros(n)  # last finite angle per joint (what read() reports)
+        self._q_accepted = np.zeros(n)  # newest angles taken while the watchdog was not latched (the hold)
         self._qd = np.zeros(n)
         self._q_t: float | None = None  # local time of the newest angles
         self._p = np.zeros(2 * n if self._pneumatic else 0)
@@ -232,7 +244,8 @@ class HardwarePlant:
         # commands
         self._u = np.asarray(m.rest_input(), dtype=float).copy()  # what the robot was last sent
         self._u_sent_wall: float | None = self._clock()  # rate limiting starts from the rest input
-        self._hold_q: np.ndarray | None = None
+        self._hold_q: np.ndarray | None = None  # the "hold" safe state, taken once per safe-state episode
+        self._safe_held = False  # write_safe_state holds the plant until the next valid write
         self._heartbeat = 0
         self._pending = Fault.NONE
         self.t_s = 0.0
@@ -344,6 +357,7 @@ class HardwarePlant:
         with self._lock:
             now = self._clock()
             self.watchdog.rearm(now)
+            self._q_accepted = self._q_good.copy()  # what came up while the topics did is trusted now
             self._u_sent_wall = now
             if self._pneumatic:
                 self._u = np.clip(self._p.copy(), self._u_lo, self._u_hi)  # rate limiting starts from here
@@ -512,6 +526,8 @@ class HardwarePlant:
         good = np.isfinite(q)
         self._q = q
         self._q_good = np.where(good, q, self._q_good)
+        if not self.watchdog.latched:  # the sample that latched it (a jump, a NaN) and later ones: never held
+            self._q_accepted = np.where(good, q, self._q_accepted)
         self._q_t = t
         if qd is not None:
             self._qd = np.where(good, qd, 0.0)
@@ -537,7 +553,8 @@ class HardwarePlant:
     # -- the plant interface ----------------------------------------------------------
     def read(self) -> Measurement:
         """The newest sensor sample at plant time ``t_s``; never raises. A joint without a
-        valid angle holds its last good one (zero velocity); the faults say why."""
+        finite angle holds its last finite one (zero velocity); the faults say why. A jumped
+        sample is reported as it came, flagged SENSOR_JUMP (the hold never takes it)."""
         with self._lock:
             now = self._clock()
             if self.watchdog.check(now):
@@ -559,7 +576,8 @@ class HardwarePlant:
     def write(self, command: Command) -> WriteStatus:
         """Publish ``command`` (clamped, rate-limited) and a heartbeat; while the watchdog
         is latched, the safe state instead. Never raises: a command of the wrong size or
-        with NaN/inf is rejected (the previous one is sent again)."""
+        with NaN/inf is rejected (the previous one is sent again). A valid command releases
+        :meth:`write_safe_state`'s hold; its rate limit starts from the chambers' pressures."""
         with self._lock:
             now = self._clock()
             latched = self.watchdog.check(now)
@@ -587,7 +605,11 @@ class HardwarePlant:
                 if self._safe_sent_s is None:
                     self._safe_sent_s = now
             else:
-                self._hold_q = None
+                if ok or not self._safe_held:  # a rejected command keeps the e-stop's safe state
+                    self._hold_q = None
+                    if self._safe_held and self._pneumatic and self._p_seen:
+                        self._u = np.clip(self._p.copy(), self._u_lo, self._u_hi)  # refill from what they hold
+                    self._safe_held = False
                 self._safe_sent_s = None
                 target = np.clip(u, self._u_lo, self._u_hi)
                 if not np.array_equal(target, u) and ok:
@@ -607,28 +629,60 @@ class HardwarePlant:
             self._publish(target, now)
             return WriteStatus(ok=ok, applied=target.copy(), faults=faults, message=message)
 
+    def write_safe_state(self) -> WriteStatus:
+        """Publish the safe state now with its heartbeat, past the rate limiter: every
+        chamber 0 kPa (whatever ``safety.safe_state`` says for the watchdog), Baxter's q_des
+        held at the newest position taken while the watchdog was not latched. The hold is
+        taken once: until the next valid :meth:`write`, every call (and :meth:`keepalive`)
+        sends the same safe state. Never raises."""
+        with self._lock:
+            now = self._clock()
+            if self.watchdog.check(now) and self._safe_sent_s is None:
+                self._safe_sent_s = now
+            self._safe_held = True
+            target = self._safe_command(vent=self._pneumatic)
+            self.safe_writes += 1
+            self._publish(target, now)
+            kind = "vent" if self._pneumatic else "hold"
+            return WriteStatus(ok=True, applied=target.copy(), message=f"safe state sent ({kind})")
+
     @property
     def write_period_s(self) -> float:
         """The command topic's period (``rate_hz`` of desired_pressures / joint_command)."""
         return 1.0 / self._cmd_rate_hz
+
+    @property
+    def heartbeat(self) -> int:
+        """The heartbeat value sent with the newest command (+1 per command, mod 2**32): the
+        robot sees it just before that command, so it numbers the commands in the order sent."""
+        return self._heartbeat
 
     def keepalive(self) -> bool:
         """Send the held command again (and a heartbeat) when no write came for
         :attr:`write_period_s`; True if it did. For a loop that does not write every
         control period (open loop, paused): without it the robot's heartbeat watchdog
         (``safety.heartbeat_timeout_s``) puts it in its safe state. While the watchdog
-        is latched, what goes out is the safe state."""
+        is latched, or :meth:`write_safe_state` holds, what goes out is the safe state."""
         with self._lock:
             if self._u_sent_wall is not None and self._clock() - self._u_sent_wall < self.write_period_s:
                 return False
-            self.write(Command(self._u.copy()))
+            if self._safe_held:
+                self.write_safe_state()
+            else:
+                self.write(Command(self._u.copy()))
             return True
 
-    def _safe_command(self) -> np.ndarray:
-        if self.safe_state == "vent":
+    def _safe_command(self, vent: bool | None = None) -> np.ndarray:
+        """The safe state (lock held): 0 kPa on every chamber when ``vent`` (default:
+        ``safety.safe_state`` says so), else a hold taken once until released: Baxter's
+        q_des at the newest angles the watchdog accepted, a pneumatic arm's pressures last sent."""
+        if vent is None:
+            vent = self.safe_state == "vent"
+        if vent:
             return np.zeros(self.info.n_inputs)
-        if self._hold_q is None:  # Baxter: hold q_des at the last good measured q
-            self._hold_q = np.clip(self._q_good.copy(), self.info.u_min, self.info.u_max)
+        if self._hold_q is None:
+            held = self._u if self._pneumatic else self._q_accepted
+            self._hold_q = np.clip(held.copy(), self._u_lo, self._u_hi)
         return self._hold_q.copy()
 
     def _publish(self, u: np.ndarray, now: float) -> None:
@@ -669,7 +723,8 @@ class HardwarePlant:
             ok, why = self.watchdog.clear(self._clock())
             if ok:
                 self._safe_sent_s = None
-                self._hold_q = None
+                if not self._safe_held:  # the e-stop's hold stays where it is
+                    self._hold_q = None
                 LOGGER.info("hardware %s: watchdog fault cleared", self.info.name)
             return ok, why
 
