@@ -15,11 +15,12 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 
+from console.api_common import ErrorResponse
 from console.runtime import Runtime
 
 __all__ = ["hardware_router"]
 
-_SIMULATED = {404: {"description": "the plant is simulated: no hardware"}}
+_SIMULATED = {404: {"model": ErrorResponse, "description": "the plant is simulated: no hardware"}}
 
 
 class ClearResponse(BaseModel):
@@ -40,7 +41,7 @@ def hardware_router(runtime: Runtime) -> APIRouter:
         return status
 
     @router.post("/api/hardware/clear", response_model=ClearResponse,
-                 responses={**_SIMULATED, 409: {"description": "the fault's cause persists"}})
+                 responses={**_SIMULATED, 409: {"model": ErrorResponse, "description": "the fault's cause persists"}})
     def clear() -> ClearResponse:
         """Release the watchdog's latched safe state; refused (409) while its cause persists.
         Control resumes at the next tick, the pressures rising at the hardware file's rate limit."""

@@ -17,6 +17,7 @@ from typing import Literal
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field
 
+from console.api_common import ErrorResponse, StrictBool
 from console.control import EStopEngagedError
 from console.goal import demo_scripts, parse_goal_text
 from console.runtime import Runtime, Snapshot
@@ -48,7 +49,7 @@ class DemoResponse(BaseModel):
 
 class DemoStartRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    repeat: bool = Field(True, description="start over at the end of the cycle (a looping demo)")
+    repeat: StrictBool = Field(True, description="start over at the end of the cycle (a looping demo)")
 
 
 def _run_response(snap: Snapshot) -> RunResponse:
@@ -63,7 +64,7 @@ def _run_response(snap: Snapshot) -> RunResponse:
 def run_router(runtime: Runtime) -> APIRouter:
     """The run-control and demo endpoints of ``runtime``."""
     router = APIRouter()
-    refused = {409: {"description": "the emergency stop is engaged"}}
+    refused = {409: {"model": ErrorResponse, "description": "the emergency stop is engaged"}}
 
     @router.get("/api/run", response_model=RunResponse, tags=["run control"])
     def run_state() -> RunResponse:
@@ -91,7 +92,8 @@ def run_router(runtime: Runtime) -> APIRouter:
                 for d in demo_scripts(runtime.plant).values()]
 
     @router.post("/api/goal/demos/{name}", response_model=DemoResponse,
-                 responses={404: {"description": "no such demo for this plant"}, **refused}, tags=["control"])
+                 responses={404: {"model": ErrorResponse, "description": "no such demo for this plant"}, **refused},
+                 tags=["control"])
     def start_demo(name: str, body: DemoStartRequest | None = None) -> DemoResponse:
         """Switch to the demo's controller and start its script now (looping unless repeat=false)."""
         demo = demo_scripts(runtime.plant).get(name)

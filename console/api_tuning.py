@@ -12,9 +12,13 @@ Each study is its own ``softarm tune`` process, started like the experiments of
 (a second is refused with 409), and its output folder is ``<recordings>/tuning/<id>``
 (beside the recordings, as the presets and theta files are). Its progress, best trial and,
 when done, the comparison of the defaults with the best are read off the ``tune.json``
-the CLI rewrites after every batch of trials; studies an earlier server left in that
-folder are listed too (a study cut off with its server reads "interrupted"), and ids go
-on after theirs, so a new study never lands in an old study's folder.
+the CLI rewrites after every batch of trials (what it holds is read leniently: a value of
+the wrong type reads as unknown); studies an earlier server left in that folder are
+listed too (a study cut off with its server reads "interrupted"), and ids go on after
+theirs. A new study never lands in an old study's folder (``softarm tune`` would resume
+the study it finds there): its folder is created when it starts, under the first id
+whose folder does not exist yet (one left without a ``tune.json``, or one another server
+on the same folder just claimed, is skipped).
 
 Loading the best copies its ``best-preset.toml`` into the console's presets
 (:class:`console.presets.PresetStore`) as ``tuned-<experiment>-<id>`` and applies it with
@@ -39,12 +43,12 @@ import weakref
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from console.api_common import ErrorResponse
+from console.api_common import ErrorResponse, StrictInt
 from console.api_experiments import start_low_priority
 from console.presets import Preset, PresetError, PresetStore, load_preset
 from console.runtime import Runtime
@@ -136,8 +140,8 @@ class TuningRequest(BaseModel):
         extra="forbid", json_schema_extra={"examples": [{"space": "king-louie-steps", "trials": 20, "workers": 2}]},
     )
     space: str = Field(description="a shipped space (GET /api/tuning/spaces)")
-    trials: int = Field(20, ge=1, le=MAX_TRIALS, description="trials in all, the defaults (trial 0) included")
-    workers: int = Field(min(2, os.cpu_count() or 1), ge=1, description="trials run at once (at most the CPUs)")
+    trials: StrictInt = Field(20, ge=1, le=MAX_TRIALS, description="trials in all, the defaults (trial 0) included")
+    workers: StrictInt = Field(min(2, os.cpu_count() or 1), ge=1, description="trials run at once (at most the CPUs)")
 
     @field_validator("space")
     @classmethod
@@ -226,15 +230,27 @@ class TuningJobs:
             if running:
                 raise RuntimeError(f"study {running[0].id} of {running[0].space!r} is running; "
                                    "wait for it or stop it")
-            study_id = self._next_id
-            self._next_id += 1
-            out = self._dir / str(study_id)
+            study_id, out = self._claim_folder()
             args = [*self._command, space, "--space", str(spaces[space]), "--trials", str(trials),
                     "--workers", str(workers), "--out", str(out)]
             proc = start_low_priority(args)
             study = self._studies[study_id] = _Study(study_id, space, trials, workers, out, proc)
         threading.Thread(target=self._follow, args=(study,), daemon=True, name=f"tuning-{study_id}").start()
         return study
+
+    def _claim_folder(self) -> tuple[int, Path]:
+        """The next study id whose folder does not exist, and that folder, created now (so that
+        it is this study's alone: ``softarm tune`` resumes whatever study it finds in its --out)."""
+        self._dir.mkdir(parents=True, exist_ok=True)
+        while True:
+            study_id = self._next_id
+            self._next_id += 1
+            out = self._dir / str(study_id)
+            try:
+                out.mkdir()
+            except FileExistsError:
+                continue
+            return study_id, out
 
     def _follow(self, study: _Study) -> None:
         """Collect the child's output until it exits; keep the last lines that are not its progress bar."""
@@ -326,6 +342,8 @@ def _close_all() -> None:
 def _state(study: _Study, status: dict[str, Any]) -> StudyState:
     """The study's state: the child's while it runs (tune.json's), else by how it ended."""
     written = status.get("state")
+    if written not in get_args(StudyState):
+        written = None  # a tune.json of another version, or a damaged one: as if it said nothing
     if study.proc is None:  # an earlier server's: one that was running then was cut off with it
         return "interrupted" if written in ("running", "reporting", None) else written
     if study.returncode is None:
@@ -345,12 +363,26 @@ def _finite(value: Any) -> float | None:
     return number if math.isfinite(number) else None
 
 
+def _count(value: Any, default: int = 0) -> int:
+    """A count from tune.json (``default`` when it is not an integer there)."""
+    return value if isinstance(value, int) and not isinstance(value, bool) else default
+
+
+def _text(value: Any) -> str | None:
+    """A name from tune.json (None when it is not a string there)."""
+    return value if isinstance(value, str) else None
+
+
 def _trial(doc: Any) -> TrialSummary | None:
-    if not isinstance(doc, dict) or "trial" not in doc:
+    """A trial of tune.json, its values read leniently (a file another server or a crash
+    left may hold anything); None when it names no trial."""
+    if not isinstance(doc, dict) or _count(doc.get("trial"), -1) < 0:
         return None
-    params = {str(k): v for k, v in (doc.get("params") or {}).items() if _finite(v) is not None}
-    return TrialSummary(trial=int(doc["trial"]), value=_finite(doc.get("value")), params=params,
-                        feasible=doc.get("feasible"))
+    params = doc.get("params") if isinstance(doc.get("params"), dict) else {}
+    feasible = doc.get("feasible")
+    return TrialSummary(trial=doc["trial"], value=_finite(doc.get("value")),
+                        params={str(k): float(v) for k, v in params.items() if _finite(v) is not None},
+                        feasible=feasible if isinstance(feasible, bool) else None)
 
 
 def _clean(value: Any) -> Any:
@@ -368,16 +400,17 @@ def _response(study: _Study) -> StudyResponse:
     status = study.status()
     state = _state(study, status)
     final = status.get("final") if state == "done" else None
+    comparison = final.get("comparison") if isinstance(final, dict) else None
     error = None
     if state == "failed":
         error = "\n".join(study.stderr_tail) or f"softarm tune exited with {study.returncode}"
     return StudyResponse(
         id=study.id, space=study.space, experiment=str(status.get("experiment", study.space)),
-        controller=status.get("controller"), objective=status.get("objective"), state=state,
-        stop_requested=study.stop_requested, trials_total=int(status.get("trials_total", study.trials)),
-        trials_done=int(status.get("trials_done", 0)), trials_failed=int(status.get("trials_failed", 0)),
+        controller=_text(status.get("controller")), objective=_text(status.get("objective")), state=state,
+        stop_requested=study.stop_requested, trials_total=_count(status.get("trials_total"), study.trials),
+        trials_done=_count(status.get("trials_done")), trials_failed=_count(status.get("trials_failed")),
         workers=study.workers, best=_trial(status.get("best")), defaults=_trial(status.get("defaults")),
-        comparison=_clean(final.get("comparison")) if isinstance(final, dict) and final.get("comparison") else None,
+        comparison=_clean(comparison) if isinstance(comparison, dict) and comparison else None,
         best_preset=state == "done" and (study.out_dir / "best-preset.toml").is_file(),
         preset_name=study.preset_name, started_at=study.started_s,
         elapsed_s=(study.ended_s or time.time()) - study.started_s, returncode=study.returncode,
@@ -410,7 +443,9 @@ def tuning_router(jobs: TuningJobs, runtime: Runtime, presets: PresetStore) -> A
         return [_response(study) for study in jobs.studies()]
 
     @router.post("/api/tuning", response_model=StudyResponse, status_code=202,
-                 responses={409: {"model": ErrorResponse, "description": "a study is running"}})
+                 responses={409: {"model": ErrorResponse, "description": "a study is running"},
+                            422: {"model": ErrorResponse, "description": "an unknown space, trials outside "
+                                  f"1..{MAX_TRIALS} or more workers than CPUs (each an integer); nothing started"}})
     def start(body: TuningRequest) -> StudyResponse:
         """Start a study of a shipped space in its own low-priority ``softarm tune`` process; follow
         it at GET /api/tuning/{id}. An unknown space, trials outside 1..500 or more workers than

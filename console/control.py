@@ -66,6 +66,7 @@ from plant.impedance import ImpedanceArm
 from plant.interface import InputKind, Measurement, PlantInfo
 from plant.model import ArmModel
 
+from console.api_common import error_text, json_text
 from console.deadline import DeadlineStats, DeadlineTracker, summarize
 from console.goal import LiveGoal
 
@@ -282,17 +283,8 @@ def _gain_error(err: dict, joint_names: tuple[str, ...]) -> str:
     where = field
     if len(loc) > 1:
         where = f"{field}[{loc[1]}] ({_joint_label(joint_names, loc[1])})"
-    kind = err.get("type")
-    ctx = err.get("ctx") or {}
-    if kind == "finite_number":
-        what = "must be a finite number (NaN and infinity are refused)"
-    elif kind == "greater_than_equal":
-        what = f"must be >= {float(ctx.get('ge', 0.0)):g}"
-    else:
-        what = str(err.get("msg", "invalid"))
-    value = err.get("input")
-    shown = f" = {value!r}" if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
-    return f"{where}{shown}: {what}"
+    shown, what = error_text(err)
+    return f"{where}{'' if shown is None else ' = ' + shown}: {what}"
 
 
 def patch_weights(current: MPCWeights, patch: Mapping[str, object], joint_names: tuple[str, ...]) -> MPCWeights:
@@ -304,8 +296,9 @@ def patch_weights(current: MPCWeights, patch: Mapping[str, object], joint_names:
         joint_names: the plant's joints, for the lengths and the messages.
 
     Raises:
-        ValueError: an unknown gain, the wrong number of values, or a NaN, infinite or
-            negative value; the message names the gain and the joint, e.g.
+        ValueError: an unknown gain, the wrong number of values, or a value that is not
+            a number (``true``/``false`` and strings are refused, as the schema is strict),
+            NaN, infinite or negative; the message names the gain and the joint, e.g.
             ``alpha[2] (J3 kl_elbow) = -1.0: must be >= 0``.
     """
     cls = type(current)
@@ -320,7 +313,7 @@ def patch_weights(current: MPCWeights, patch: Mapping[str, object], joint_names:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             value = [value] * n
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{name} must be a list of {n} numbers (one per joint), got {value!r}")
+            raise ValueError(f"{name} must be a list of {n} numbers (one per joint), got {json_text(value)}")
         if len(value) != n:
             raise ValueError(
                 f"{name} has {len(value)} values; this plant has {n} joints ({', '.join(joint_names)})"
@@ -403,19 +396,8 @@ def _adaptive_where(loc: tuple, links: tuple[str, ...], layout: tuple[tuple[str,
 
 def _adaptive_error(err: dict, links: tuple[str, ...], layout: tuple[tuple[str, ...], ...]) -> str:
     where = _adaptive_where(tuple(err.get("loc", ())), links, layout)
-    kind = err.get("type")
-    ctx = err.get("ctx") or {}
-    if kind == "finite_number":
-        what = "must be a finite number (NaN and infinity are refused)"
-    elif kind in ("greater_than_equal", "greater_than", "less_than_equal", "less_than"):
-        op = {"greater_than_equal": ">=", "greater_than": ">", "less_than_equal": "<=", "less_than": "<"}[kind]
-        key = {"greater_than_equal": "ge", "greater_than": "gt", "less_than_equal": "le", "less_than": "lt"}[kind]
-        what = f"must be {op} {float(ctx.get(key, 0.0)):g}"
-    else:
-        what = str(err.get("msg", "invalid"))
-    value = err.get("input")
-    shown = f" = {value!r}" if _is_number(value) else ""
-    return f"{where}{shown}: {what}"
+    shown, what = error_text(err)
+    return f"{where}{'' if shown is None else ' = ' + shown}: {what}"
 
 
 def patch_adaptive_gains(
@@ -436,8 +418,9 @@ def patch_adaptive_gains(
         layout: the regressor elements per link (the shapes).
 
     Raises:
-        ValueError: an unknown field, a wrong shape, or a NaN, infinite, negative or
-            out-of-range value; the message names the field, the link and the
+        ValueError: an unknown field, a wrong shape, or a value that is not a number
+            (``true``/``false``, a string), NaN, infinite, negative or out of range; the
+            message names the field, the link and the
             element, e.g. ``gamma[2][0] (link 3 kl_elbow, element a[1,5]) = -1.0: must be >= 0``.
     """
     known = list(AdaptiveGains.model_fields)
@@ -452,7 +435,7 @@ def patch_adaptive_gains(
             if _is_number(value):
                 value = [value] * n
             if not isinstance(value, (list, tuple)):
-                raise ValueError(f"{name} must be a list of {n} numbers (one per adapted link), got {value!r}")
+                raise ValueError(f"{name} must be a list of {n} numbers (one per adapted link), got {json_text(value)}")
             if len(value) != n:
                 raise ValueError(f"{name} has {len(value)} values; the adaptive controller adapts {n} links "
                                  f"({', '.join(links)})")
@@ -460,7 +443,7 @@ def patch_adaptive_gains(
             if _is_number(value):
                 value = [value] * n
             if not isinstance(value, (list, tuple)):
-                raise ValueError(f"{name} must be one list per adapted link ({n}), got {value!r}")
+                raise ValueError(f"{name} must be one list per adapted link ({n}), got {json_text(value)}")
             if len(value) != n:
                 raise ValueError(f"{name} has {len(value)} lists; the adaptive controller adapts {n} links "
                                  f"({', '.join(links)}), one list per link")
@@ -471,7 +454,7 @@ def patch_adaptive_gains(
                     row = [row] * size
                 if not isinstance(row, (list, tuple)):
                     raise ValueError(f"{name}[{i}] (link {i + 1} {links[i]}) must be a list of {size} numbers, "
-                                     f"got {row!r}")
+                                     f"got {json_text(row)}")
                 if len(row) != size:
                     raise ValueError(
                         f"{name}[{i}] (link {i + 1} {links[i]}) has {len(row)} values; the regressor of "
@@ -480,7 +463,7 @@ def patch_adaptive_gains(
                 rows.append(tuple(row))
             value = tuple(rows)
         elif not _is_number(value):
-            raise ValueError(f"{name} must be a number, got {value!r}")
+            raise ValueError(f"{name} must be a number, got {json_text(value)}")
         merged[name] = value
     try:
         return AdaptiveGains(**merged)

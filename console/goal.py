@@ -29,9 +29,10 @@ from typing import Literal
 
 import numpy as np
 
-from controllers.goals import GoalEvent, GoalScript, SineTrajectory, StepSequence, parse_goal_script
+from controllers.goals import MIN_CYCLE_S, GoalEvent, GoalScript, SineTrajectory, StepSequence, parse_goal_script
 from plant import LB_KG
 from plant.interface import PlantInfo
+from plant.model import PAYLOAD_TOLERANCE_KG, payload_limit_text
 
 __all__ = [
     "GoalKind",
@@ -90,10 +91,13 @@ def _offset_rad(offset_deg: float | Sequence[float], info: PlantInfo) -> np.ndar
     return np.deg2rad(np.broadcast_to(offset, (info.n_joints,))).copy()
 
 
-def _positive(name: str, value: float) -> float:
+def _at_least(name: str, value: float, minimum: float, why: str) -> float:
+    """``value`` as a float, or a ValueError: not finite, not > 0, or below ``minimum`` (``why`` says why)."""
     value = float(value)
     if not (math.isfinite(value) and value > 0.0):
         raise ValueError(f"{name} must be a finite number > 0, got {value:g}")
+    if value < minimum:
+        raise ValueError(f"{name} = {value:g} s: must be at least {minimum:g} s ({why})")
     return value
 
 
@@ -114,13 +118,16 @@ def build_steps(
         offset_deg: the goal of every joint between steps (one value or one per joint).
 
     Returns a :class:`StepSequence` of two steps lasting ``2 hold_s``; run it with
-    ``repeat=True`` to step until stopped. Raises ValueError for bad numbers or a
-    goal outside the joint limits.
+    ``repeat=True`` to step until stopped. Raises ValueError for bad numbers, a hold
+    shorter than half of :data:`controllers.goals.MIN_CYCLE_S` (the cycle, two holds,
+    lasts at least 0.5 s, so that the goal cannot chatter at the control rate) or a goal
+    outside the joint limits.
     """
     if not math.isfinite(float(amplitude_deg)):
         raise ValueError(f"amplitude_deg must be finite, got {amplitude_deg}")
+    hold = _at_least("hold_s", hold_s, MIN_CYCLE_S / 2, f"a cycle of two holds lasts at least {MIN_CYCLE_S:g} s")
     script = StepSequence.alternating(
-        info.n_joints, joints, math.radians(amplitude_deg), _positive("hold_s", hold_s), 2,
+        info.n_joints, joints, math.radians(amplitude_deg), hold, 2,
         offset_rad=_offset_rad(offset_deg, info),
     )
     check_goal_limits(script, info)
@@ -136,12 +143,14 @@ def build_sine(
 ) -> SineTrajectory:
     """One period of ``offset + amplitude sin(2 pi t / period_s)`` on ``joints`` (0-based).
 
-    Raises ValueError for bad numbers or a goal outside the joint limits.
+    Raises ValueError for bad numbers, a period shorter than
+    :data:`controllers.goals.MIN_CYCLE_S` (0.5 s) or a goal outside the joint limits.
     """
     if not math.isfinite(float(amplitude_deg)):
         raise ValueError(f"amplitude_deg must be finite, got {amplitude_deg}")
+    period = _at_least("period_s", period_s, MIN_CYCLE_S, "the shortest cycle of a goal")
     script = SineTrajectory(
-        math.radians(amplitude_deg), _positive("period_s", period_s), _offset_rad(offset_deg, info),
+        math.radians(amplitude_deg), period, _offset_rad(offset_deg, info),
         joints, info.n_joints,
     )
     check_goal_limits(script, info)
@@ -149,7 +158,8 @@ def build_sine(
 
 
 def parse_goal_text(text: str, info: PlantInfo) -> GoalScript:
-    """A goal script in the text format of :mod:`controllers.goals`, for ``info``'s joints.
+    """A goal script in the text format of :mod:`controllers.goals`, for ``info``'s joints
+    (within that module's limits: size, lines, a cycle of at least 0.5 s, events per cycle).
 
     Raises:
         controllers.goals.GoalScriptError: a malformed line (the message starts
@@ -240,15 +250,17 @@ def _goal_extremes(script: GoalScript) -> tuple[np.ndarray, np.ndarray]:
 
 def check_goal_limits(script: GoalScript, info: PlantInfo) -> None:
     """Raise ValueError naming the joint when the script asks for an angle outside its limits,
-    or naming the event when it grasps more than the plant can carry."""
+    or naming the event when it grasps more than the plant can carry (beyond the plant's
+    half-gram tolerance, :data:`plant.model.PAYLOAD_TOLERANCE_KG`: "payload=1.361kg", the
+    thesis's figure for 3 lb, is 3 lb), with the limit exactly."""
     if script.n_joints != info.n_joints:
         raise ValueError(f"the goal has {script.n_joints} joints; {info.name} has {info.n_joints}")
-    for event in script.events:
-        if event.payload_kg > info.max_payload_kg + 1e-9:
+    for event in script.events:  # the plant's own check (plant.model.validate_payload), ahead of time
+        if event.payload_kg > info.max_payload_kg + PAYLOAD_TOLERANCE_KG:
             raise ValueError(
-                f"the grasp at t={event.t_s:g} s takes {event.payload_kg:.3f} kg "
-                f"({event.payload_kg / LB_KG:.2f} lb), more than {info.name}'s maximum payload of "
-                f"{info.max_payload_kg:.3f} kg ({info.max_payload_kg / LB_KG:.2f} lb)"
+                f"the grasp at t={event.t_s:g} s takes {event.payload_kg:.6g} kg "
+                f"({event.payload_kg / LB_KG:.6g} lb), more than {info.name}'s maximum payload of "
+                f"{payload_limit_text(info.max_payload_kg)}"
             )
     lo, hi = _goal_extremes(script)
     for j, name in enumerate(info.joint_names):

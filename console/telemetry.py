@@ -33,6 +33,7 @@ import asyncio
 import json
 import logging
 import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,7 +45,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, Field
 
 
-from console.api_common import fault_names, finite_list
+from console.api_common import QueryBool, fault_names, finite_list
 from console.deadline import HISTOGRAM_BIN_US, HISTOGRAM_KEYS, DeadlineStats, Spread
 from console.runtime import Runtime, Snapshot
 
@@ -147,15 +148,19 @@ def telemetry_frame(snap: Snapshot, seq: int = 0) -> dict[str, Any]:
     }
 
 
+_DECIMAL_RE = re.compile(r"(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
 def parse_rate_hz(text: str | None) -> float:
     """The ``rate_hz`` query parameter as a number of frames per second, or a ValueError
-    saying what is wrong (not a number, NaN, outside ``MIN_RATE_HZ .. MAX_RATE_HZ``)."""
+    saying what is wrong (not a plain decimal number such as ``30`` or ``12.5``: Python's
+    ``float`` would also take ``1_0``, `` 30``, ``inf`` or other scripts' digits; outside
+    ``MIN_RATE_HZ .. MAX_RATE_HZ``)."""
     if text is None or text == "":
         return DEFAULT_RATE_HZ
-    try:
-        rate = float(text)
-    except ValueError:
-        raise ValueError(f"rate_hz = {text!r}: must be a number of frames per second") from None
+    if not _DECIMAL_RE.fullmatch(text):
+        raise ValueError(f"rate_hz = {text!r}: must be a number of frames per second")
+    rate = float(text)
     if not (MIN_RATE_HZ <= rate <= MAX_RATE_HZ):  # NaN fails this too
         raise ValueError(f"rate_hz = {text}: must be between {MIN_RATE_HZ:g} and {MAX_RATE_HZ:g} frames per second")
     return rate
@@ -437,7 +442,7 @@ def telemetry_router(runtime: Runtime) -> APIRouter:
         await hub_here().serve(websocket, rate)
 
     @router.get("/api/loop", response_model=LoopResponse, tags=["status"])
-    def loop_stats(histograms: bool = False) -> LoopResponse:
+    def loop_stats(histograms: QueryBool = False) -> LoopResponse:
         """The control loop's timing: deadline misses, skipped ticks, the fraction of deadlines
         met, rolling p50/p99/max of start latency, latency, period jitter and step time, the
         worst ticks; with ``histograms=true`` the histograms since the last reset."""

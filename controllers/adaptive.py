@@ -71,7 +71,8 @@ __all__ = [
 ADAPTIVE_LAWS: tuple[str, ...] = ("none", "mrac-mpc", "mrac-direct", "composite-mpc")
 _TARGET_EVERY = 10  # ticks between two pressure-target solves of the composite law (same goal)
 
-Gain = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Gain = Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)]
+"""An adaptive gain: a finite number >= 0, strictly (no booleans, no strings), as the MPC weights."""
 
 
 def _slider(lo: float, hi: float, step: float) -> dict:
@@ -90,14 +91,14 @@ class AdaptiveGains(BaseModel):
     thesis's elements differ by three orders of magnitude (a wrist pressure
     term against a gravity term), and its absolute Gammas were tuned one by
     one. theta itself is in the thesis's units (Omega = theta . Phi). The last three belong to the
-    composite law (:class:`PredictionErrorLaw`). Every value is finite and
-    non-negative (pydantic refuses NaN, infinities and negatives, naming the
-    field and the element).
+    composite law (:class:`PredictionErrorLaw`). Every value is a finite,
+    non-negative number (pydantic refuses NaN, infinities and negatives, and,
+    strictly, booleans and strings, naming the field and the element).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    alpha_ref: tuple[Annotated[float, Field(gt=0.0, allow_inf_nan=False)], ...] = Field(
+    alpha_ref: tuple[Annotated[float, Field(strict=True, gt=0.0, allow_inf_nan=False)], ...] = Field(
         description="reference model rate alpha (1/s), Eq 4.9", json_schema_extra=_slider(0.1, 20, 0.1)
     )
     gamma: tuple[tuple[Gain, ...], ...] = Field(
@@ -110,10 +111,10 @@ class AdaptiveGains(BaseModel):
     deadband_deg: Gain = Field(
         1.0, description="no adaptation while |q_err| is below this (deg), Eq 4.11", json_schema_extra=_slider(0, 5, 0.05)
     )
-    forgetting: Annotated[float, Field(gt=0.9, le=1.0, allow_inf_nan=False)] = Field(
+    forgetting: Annotated[float, Field(strict=True, gt=0.9, le=1.0, allow_inf_nan=False)] = Field(
         0.999, description="composite law: RLS forgetting factor per tick", json_schema_extra=_slider(0.95, 1, 0.0005)
     )
-    covariance: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] = Field(
+    covariance: Annotated[float, Field(strict=True, gt=0.0, allow_inf_nan=False)] = Field(
         1.0, description="composite law: initial (and largest) RLS covariance", json_schema_extra=_slider(0.1, 100, 0.1)
     )
     prediction_deadband_rad_s2: Gain = Field(

@@ -2,9 +2,9 @@
 
 Each gain is a per-joint tuple of finite, non-negative floats with a slider
 range in its JSON schema (``json_schema_extra``: ``slider_min``,
-``slider_max``, ``slider_step``); pydantic validates every element, so a NaN,
-infinite or negative weight is refused with a message that names the field
-and the joint. The console's REST API, its OpenAPI document and the viser
+``slider_max``, ``slider_step``); pydantic validates every element, strictly,
+so a NaN, infinite or negative weight, a boolean or a string ("10") is refused
+with a message that names the field and the joint (an integer is a number). The console's REST API, its OpenAPI document and the viser
 sliders all read these classes.
 """
 
@@ -27,7 +27,9 @@ __all__ = [
     "BAXTER_TABLE_3_1",
 ]
 
-Weight = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Weight = Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)]
+"""A weight: a finite number >= 0; strict, so that ``True`` is not 1 nor ``"1"`` one (the same
+rule as the console's request numbers, :data:`console.api_common.StrictNumber`)."""
 
 
 def _slider(lo: float, hi: float, step: float) -> dict:

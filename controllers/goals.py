@@ -44,10 +44,17 @@ of the last interval (a single step needs ``end``); a sine without ``end``
 lasts one period. ``grasp`` (fields ``t`` and ``payload``, in ``lb`` or ``kg``,
 > 0) and ``release`` (field ``t``) go with step lines only, at times within the
 run; they may come in any order among the steps. Sine fields: ``joints`` (required), ``amplitude`` (one value,
-or one per listed joint), ``period`` (> 0), ``offset`` (the goal of every
+or one per listed joint), ``period`` (at least 0.5 s), ``offset`` (the goal of every
 joint about which the listed ones swing: one value or one per joint, default
 0), ``phase`` (one value or one per listed joint, default 0). Errors raise
 :class:`GoalScriptError` with the line number.
+
+Limits, so that no script can flood the control loop that runs it (a repeating script
+fires its events again every cycle, and a cycle of a millisecond would fire them every
+tick): a script has at most :data:`MAX_SCRIPT_CHARS` characters and
+:data:`MAX_SCRIPT_LINES` lines; it lasts at least :data:`MIN_CYCLE_S` (0.5 s: its
+``duration_s``, one cycle when it repeats), a sine's period is at least that too, and
+one cycle holds at most :data:`MAX_EVENTS_PER_CYCLE` grasp and release lines.
 """
 
 from __future__ import annotations
@@ -66,11 +73,24 @@ __all__ = [
     "GoalEvent",
     "GoalScript",
     "GoalScriptError",
+    "MAX_EVENTS_PER_CYCLE",
+    "MAX_SCRIPT_CHARS",
+    "MAX_SCRIPT_LINES",
+    "MIN_CYCLE_S",
     "Segment",
     "SineTrajectory",
     "StepSequence",
     "parse_goal_script",
 ]
+
+MAX_SCRIPT_CHARS = 32 * 1024
+"""The longest goal script read, characters (a pick-and-place cycle takes well under 1 KiB)."""
+MAX_SCRIPT_LINES = 1000
+"""The most lines a goal script may have (comments and blank lines count)."""
+MIN_CYCLE_S = 0.5
+"""The shortest goal script, s: its duration (one cycle when it repeats), and a sine's shortest period."""
+MAX_EVENTS_PER_CYCLE = 20
+"""The most grasp and release lines in one script (one cycle of a repeating one)."""
 
 AngleUnit = Literal["deg", "rad"]
 EventKind = Literal["grasp", "release"]
@@ -370,7 +390,14 @@ class _Parser:
         return GoalScriptError(self.line, message)
 
     def parse(self, text: str) -> GoalScript:
-        for self.line, raw in enumerate(text.split("\n"), start=1):
+        if len(text) > MAX_SCRIPT_CHARS:
+            raise GoalScriptError(None, f"the script has {len(text)} characters; a goal script has at most "
+                                  f"{MAX_SCRIPT_CHARS} characters")
+        lines = text.split("\n")
+        if len(lines) > MAX_SCRIPT_LINES:
+            raise GoalScriptError(None, f"the script has {len(lines)} lines; a goal script has at most "
+                                  f"{MAX_SCRIPT_LINES} lines")
+        for self.line, raw in enumerate(lines, start=1):
             code = re.sub(r"\s*([=,])\s*", r"\1", raw.split("#", 1)[0].lower())
             tokens = code.split()
             if not tokens:
@@ -391,17 +418,26 @@ class _Parser:
             raise GoalScriptError(None, "a script with a single step needs an 'end t=...' line")
         if self.events and self.sine is not None:
             raise GoalScriptError(self.events[0][0], "grasp and release go with step lines, not with a sine")
+        if len(self.events) > MAX_EVENTS_PER_CYCLE:
+            raise GoalScriptError(self.events[MAX_EVENTS_PER_CYCLE][0], f"a script has at most "
+                                  f"{MAX_EVENTS_PER_CYCLE} grasp and release lines (one cycle of a repeating one)")
         try:  # what no single line decides, e.g. a default run length that overflows
             if self.sine is not None:
-                return SineTrajectory(n_joints=self.n, duration_s=self.end_s, **self.sine)
-            sequence = StepSequence(self.times, np.array(self.targets), self.initial, self.end_s)
+                script: GoalScript = SineTrajectory(n_joints=self.n, duration_s=self.end_s, **self.sine)
+            else:
+                script = StepSequence(self.times, np.array(self.targets), self.initial, self.end_s)
         except ValueError as error:
             raise GoalScriptError(None, str(error)) from None
+        if script.duration_s < MIN_CYCLE_S:
+            raise GoalScriptError(None, f"the script lasts {_fmt(script.duration_s)} s; a goal script lasts at least "
+                                  f"{_fmt(MIN_CYCLE_S)} s (the shortest cycle a repeating one may have)")
+        if not self.events:
+            return script
         for line, event in self.events:
-            if event.t_s > sequence.duration_s:
+            if event.t_s > script.duration_s:
                 raise GoalScriptError(
                     line, f"{event.kind} at t={_fmt(event.t_s)}s comes after the run's end at "
-                    f"t={_fmt(sequence.duration_s)}s")
+                    f"t={_fmt(script.duration_s)}s")
         try:
             return StepSequence(self.times, np.array(self.targets), self.initial, self.end_s,
                                 events=[event for _, event in self.events])
@@ -486,6 +522,8 @@ class _Parser:
         period = self.time("period", fields["period"])
         if period <= 0.0:
             raise self.error("period must be > 0")
+        if period < MIN_CYCLE_S:
+            raise self.error(f"period={_fmt(period)}s: a sine's period is at least {_fmt(MIN_CYCLE_S)} s")
         self.sine = {
             "joints": joints,
             "period_s": period,

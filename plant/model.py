@@ -21,22 +21,42 @@ import numpy as np
 from plant.interface import InputKind
 from plant.rigid_body import PayloadMount, RigidBody
 
-__all__ = ["ArmModel", "validate_payload"]
+__all__ = ["ArmModel", "validate_payload", "payload_limit_text", "PAYLOAD_TOLERANCE_KG"]
+
+PAYLOAD_TOLERANCE_KG = 0.0005
+"""How far above a plant's maximum payload a value is still taken (as the maximum), kg: half a
+gram, the rounding of a figure given to three decimals, so that the thesis's "1.361 kg" for
+its 3 lb (1.36077711 kg) is accepted."""
+
+
+def payload_limit_text(max_payload_kg: float, first: str = "kg") -> str:
+    """A maximum payload in words, exact to the display: ``"1.36078 kg (3.00 lb)"`` (``first``
+    "kg") or ``"3.00 lb (1.36078 kg)"`` ("lb"). Six significant digits: the value printed is
+    never below what is refused (the tolerance is far wider than the rounding)."""
+    from plant.catalog import LB_KG  # here: plant.catalog imports this module
+
+    lb = max_payload_kg / LB_KG
+    lb_text = f"{lb:.2f}" if abs(lb - round(lb, 2)) < 1e-9 else f"{lb:.6g}"
+    kg_text = f"{max_payload_kg:.6g} kg"
+    return f"{kg_text} ({lb_text} lb)" if first == "kg" else f"{lb_text} lb ({kg_text})"
 
 
 def validate_payload(payload_kg: Any, max_payload_kg: float, plant: str) -> float:
-    """``payload_kg`` as a float, or a ValueError saying what is wrong with it."""
-    try:
-        kg = float(payload_kg)
-    except (TypeError, ValueError):
-        raise ValueError(f"payload_kg must be a number, got {payload_kg!r}") from None
+    """``payload_kg`` as a float in ``0 .. max_payload_kg``, or a ValueError saying what is wrong.
+
+    A number only (a bool, a string or None is refused, though Python's ``float`` would take
+    them), finite and >= 0; a value at most :data:`PAYLOAD_TOLERANCE_KG` above the maximum is
+    clipped to it, one further above is refused with the limit in kg and lb."""
+    if isinstance(payload_kg, bool) or not isinstance(payload_kg, (int, float, np.integer, np.floating)):
+        raise ValueError(f"payload_kg must be a number, got {payload_kg!r}")
+    kg = float(payload_kg)
     if not math.isfinite(kg):
         raise ValueError(f"payload_kg must be finite, got {kg}")
     if kg < 0.0:
         raise ValueError(f"payload_kg must be >= 0, got {kg}")
-    if kg > max_payload_kg + 1e-9:  # the slack lets a value that went through kg <-> lb pass
-        raise ValueError(f"payload_kg {kg:g} exceeds {plant}'s maximum of {max_payload_kg:.3f} kg")
-    return kg
+    if kg > max_payload_kg + PAYLOAD_TOLERANCE_KG:
+        raise ValueError(f"payload_kg {kg:.6g} exceeds {plant}'s maximum of {payload_limit_text(max_payload_kg)}")
+    return min(kg, float(max_payload_kg))
 
 
 class ArmModel(ABC):

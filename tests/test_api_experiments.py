@@ -47,7 +47,7 @@ def test_an_experiment_runs_in_its_own_process_and_its_table_and_metrics_come_ba
     assert done["progress_percent"] == 100
     assert "CT-MPC" in done["table"] and "RMS" in done["table"]
     out = Path(done["out_dir"])
-    assert out == tmp_path / "experiments" / "king-louie-steps"
+    assert out.parent == tmp_path / "experiments" / "king-louie-steps"  # a folder of its own (issue 12)
     assert done["metrics"] == json.loads((out / "metrics.json").read_text())
     assert [j["id"] for j in client.get("/api/experiments/jobs").json()] == [job["id"]]
 

@@ -333,3 +333,97 @@ def test_the_fuzz_strategies_reach_valid_requests(served) -> None:
     try_goal()
     assert found, "the goal strategy never produced a valid goal"
     assert client.delete("/api/goal").status_code == 200
+
+
+# -- the error contract: every refusal is {"detail": str}, declared in the OpenAPI document ------------------
+
+# Bodies no route takes, with the status and a word the answer must carry: not JSON, not UTF-8,
+# JSON that is no object, JSON sent as another content type, and one over the size limit.
+MALFORMED_BODIES = [
+    (b'{"kg": 1', "application/json", 422, "not valid JSON"),
+    (b"\xff\xfe{}", "application/json", 422, "not valid JSON"),
+    (b"[1, 2, 3]", "application/json", 422, "JSON object"),
+    (b'"text"', "application/json", 422, "JSON object"),
+    (b"1", "application/json", 422, "JSON object"),
+    (b"true", "application/json", 422, "JSON object"),
+    (b'{"name": "x"}', "text/plain", 422, "application/json"),
+    (b"name=x", "application/x-www-form-urlencoded", 422, "application/json"),
+    (b'{"name": "' + b"x" * 70_000 + b'"}', "application/json", 413, "65536 bytes"),
+]
+_ERROR_SCHEMA = {"$ref": "#/components/schemas/ErrorResponse"}
+
+
+def _operations(client: TestClient) -> list[tuple[str, str, dict]]:
+    """(method, path template, operation) of every operation in the OpenAPI document."""
+    paths = client.get("/openapi.json").json()["paths"]
+    return [(method.upper(), path, op) for path, ops in paths.items() for method, op in ops.items()]
+
+
+def _concrete(path: str, operation: dict) -> str:
+    """The path with its parameters filled in: 1 for an integer, else a plain name."""
+    for param in operation.get("parameters", []):
+        if param["in"] == "path":
+            value = "1" if param["schema"].get("type") == "integer" else "x"
+            path = path.replace("{" + param["name"] + "}", value)
+    return path
+
+
+def _assert_error_body(response, declared: dict, what: object) -> None:
+    """A 4xx the operation declares, with the error schema, and the body that schema says."""
+    assert 400 <= response.status_code < 500, (what, response.status_code, response.text)
+    assert str(response.status_code) in declared, (what, response.status_code, sorted(declared))
+    schema = declared[str(response.status_code)].get("content", {}).get("application/json", {}).get("schema")
+    assert schema == _ERROR_SCHEMA, (what, response.status_code, schema)
+    body = response.json()
+    assert set(body) == {"detail"} and isinstance(body["detail"], str) and body["detail"].strip(), (what, body)
+
+
+def test_every_operation_declares_its_errors_with_the_error_schema(served) -> None:
+    _rt, client = served
+    operations = _operations(client)
+    assert len(operations) > 40
+    document = client.get("/openapi.json").text
+    assert "HTTPValidationError" not in document  # FastAPI's list-of-errors body is never answered
+    for method, path, op in operations:
+        responses = op["responses"]
+        assert "422" in responses, (method, path)
+        for code, response in responses.items():
+            if code.startswith(("4", "5")):
+                schema = response.get("content", {}).get("application/json", {}).get("schema")
+                assert schema == _ERROR_SCHEMA, (method, path, code, response)
+
+
+def test_malformed_bodies_get_a_declared_4xx_with_a_detail_string_on_every_route(served) -> None:
+    rt, client = served
+    before = (rt.weights, rt.controller, rt.plant, rt.snapshot().payload_kg, rt.estop_status().engaged)
+    with_body = [(m, p, op) for m, p, op in _operations(client) if "requestBody" in op]
+    assert {("PUT", "/api/payload"), ("POST", "/api/estop"), ("POST", "/api/tuning"),
+            ("POST", "/api/experiments/{name}")} <= {(m, p) for m, p, _op in with_body}
+    for method, path, op in with_body:
+        url = _concrete(path, op)
+        for content, content_type, status, word in MALFORMED_BODIES:
+            response = client.request(method, url, content=content, headers={"content-type": content_type})
+            what = (method, url, content[:40], content_type)
+            assert response.status_code == status, (what, response.text)
+            _assert_error_body(response, op["responses"], what)
+            assert word in response.json()["detail"], (what, response.text)
+    assert (rt.weights, rt.controller, rt.plant, rt.snapshot().payload_kg, rt.estop_status().engaged) == before
+    assert client.get("/api/experiments/jobs").json() == [] and client.get("/api/tuning").json() == []
+
+
+def test_bad_parameters_and_framework_errors_answer_a_detail_string(served) -> None:
+    _rt, client = served
+    operations = {(m, p): op for m, p, op in _operations(client)}
+    for method, url, template in [("GET", "/api/experiments/jobs/abc", "/api/experiments/jobs/{job_id}"),
+                                  ("DELETE", "/api/experiments/jobs/1.5", "/api/experiments/jobs/{job_id}"),
+                                  ("GET", "/api/tuning/x", "/api/tuning/{study_id}"),
+                                  ("GET", "/api/loop?histograms=maybe", "/api/loop")]:
+        response = client.request(method, url)
+        assert response.status_code == 422, (url, response.text)
+        _assert_error_body(response, operations[(method, template)]["responses"], url)
+    for method, url, status in [("GET", "/api/no-such-thing", 404), ("DELETE", "/api/payload", 405),
+                                ("POST", "/api/state", 405), ("GET", "/docs-static/no-such.js", 404),
+                                ("GET", "/web/no-such.js", 404)]:
+        response = client.request(method, url)
+        assert response.status_code == status, (url, response.text)
+        assert set(response.json()) == {"detail"} and isinstance(response.json()["detail"], str), response.text

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.goals import GoalScriptError, SineTrajectory, StepSequence, parse_goal_script
+from controllers.goals import MIN_CYCLE_S, GoalScriptError, SineTrajectory, StepSequence, parse_goal_script
 
 KL = ("kl_shoulder_abduction", "kl_shoulder_flexion", "kl_elbow", "kl_wrist")
 D20, D40 = np.deg2rad(20.0), np.deg2rad(40.0)
@@ -247,7 +247,7 @@ def step_sequences(draw: st.DrawFn) -> StepSequence:
     times = np.cumsum(gaps) - gaps[0] + draw(st.floats(0.0, 10.0))
     targets = draw(st.lists(st.lists(finite_rad, min_size=n, max_size=n), min_size=len(times), max_size=len(times)))
     initial = draw(st.lists(finite_rad, min_size=n, max_size=n))
-    duration = times[-1] + draw(st.floats(0.0, 20.0))
+    duration = max(times[-1] + draw(st.floats(0.0, 20.0)), MIN_CYCLE_S)  # the text format's shortest script
     return StepSequence(times, targets, initial, duration)
 
 

@@ -1,9 +1,12 @@
 """The experiment file: a TOML document, validated before anything runs.
 
 Every key is checked (unknown keys are errors that name the key), every
-number is finite, and ``--set dotted.key=value`` overrides are applied to the
-document before validation, so a typo in an override fails as loudly as one
-in the file. See the README ("Experiments") for the format.
+number is finite and a number (``true`` is not 1, ``"8"`` is not 8: the types are
+strict, :data:`console.api_common.StrictNumber`), and ``--set dotted.key=value``
+overrides are applied to the document before validation, so a typo in an override
+fails as loudly as one in the file. There are at most :data:`MAX_OVERRIDES`
+overrides of at most :data:`MAX_OVERRIDE_CHARS` characters each. See the README
+("Experiments") for the format.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from console.api_common import StrictBool, StrictInt, StrictNumber, error_text
+
 __all__ = [
     "Experiment",
     "ExperimentError",
@@ -22,13 +27,21 @@ __all__ = [
     "apply_overrides",
     "named_experiments",
     "NAMED_DIR",
+    "MAX_OVERRIDES",
+    "MAX_OVERRIDE_CHARS",
 ]
 
 NAMED_DIR = Path(__file__).parent / "named"
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+MAX_OVERRIDES = 20
+"""The most ``--set`` overrides one experiment takes (the CLI's and the API's ``set``)."""
+MAX_OVERRIDE_CHARS = 200
+"""The longest override, ``KEY=VALUE``, characters."""
+
+Finite = StrictNumber
+NonNegative = Annotated[StrictNumber, Field(ge=0.0)]
+Positive = Annotated[StrictNumber, Field(gt=0.0)]
+Count = Annotated[StrictInt, Field(ge=1)]
 
 
 class ExperimentError(ValueError):
@@ -83,12 +96,12 @@ class GoalSection(_Section):
     """
 
     kind: Literal["steps", "sine"] = "steps"
-    links: tuple[Annotated[int, Field(ge=1)], ...]
+    links: tuple[Count, ...]
     amplitude_deg: Finite
     offset_deg: Finite | tuple[Finite, ...] = 0.0
     direction: tuple[Finite, ...] | None = None
     hold_s: Positive = 2.0  # steps: time between goal changes
-    n_steps: Annotated[int, Field(ge=1)] = 4
+    n_steps: Count = 4
     start_s: NonNegative = 0.0  # steps: time of the first goal change
     period_s: Positive = 10.0  # sine
 
@@ -113,8 +126,8 @@ class ControllerSection(_Section):
     weights: dict[str, Finite | tuple[Finite, ...]] = {}
     options: dict[str, Finite] = {}
     rate_hz: Positive | None = None
-    horizon: Annotated[int, Field(ge=1, le=500)] | None = None
-    tune: bool = True  # take part in [tuning] when it is on
+    horizon: Annotated[StrictInt, Field(ge=1, le=500)] | None = None
+    tune: StrictBool = True  # take part in [tuning] when it is on
     adaptive_gains: dict[str, Any] | None = None
     regressor: tuple[tuple[str, ...], ...] | None = None
     model_inertia_kg_m2: Positive | None = None
@@ -132,12 +145,12 @@ class TuningSection(_Section):
     controller's best (lowest mean of ``objective`` over the links) is then run
     in full as "<label> tuned". ``trials = 0`` turns tuning off."""
 
-    trials: Annotated[int, Field(ge=0, le=200)] = 0
+    trials: Annotated[StrictInt, Field(ge=0, le=200)] = 0
     factor_min: Positive = 0.1
     factor_max: Positive = 10.0
     duration_s: Positive | None = None  # default: the experiment's
     objective: Literal["rms_error_deg", "goal_error_deg", "settling_time_5pct_s"] = "rms_error_deg"
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[StrictInt, Field(ge=0)] = 0
 
 
 class AdaptationSection(_Section):
@@ -155,7 +168,7 @@ class ThesisRow(_Section):
     run's label or, failing that, its controller name."""
 
     controller: str
-    link: Annotated[int, Field(ge=1)]
+    link: Count
     metric: str
     value: Finite
     payload_kg: NonNegative | None = None  # shown only when the experiment's payload is this
@@ -173,7 +186,7 @@ class ModelAccuracySection(_Section):
 
     methods: tuple[Literal["ts", "fs", "ct"], ...] = ("ts", "fs", "ct")
     horizon_starts_s: tuple[NonNegative, ...] = (0.05, 0.2, 0.35)
-    horizon_steps: Annotated[int, Field(ge=1)] = 150
+    horizon_steps: Count = 150
     step_s: Positive = 0.001
 
 
@@ -181,7 +194,7 @@ class ReportSection(_Section):
     """Extra outputs: ``end_effector`` adds the distance of the end effector from
     where the goal pose puts it, over time (Fig 3.7)."""
 
-    end_effector: bool = False
+    end_effector: StrictBool = False
     near_m: Positive = 0.05  # "reached" threshold for the time-to-goal
 
 
@@ -191,10 +204,10 @@ class Experiment(_Section):
     name: str
     description: str = ""
     kind: Literal["closed-loop", "model-accuracy"] = "closed-loop"
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[StrictInt, Field(ge=0)] = 0
     duration_s: Positive
     rate_hz: Positive = 300.0
-    horizon: Annotated[int, Field(ge=1, le=500)] = 30
+    horizon: Annotated[StrictInt, Field(ge=1, le=500)] = 30
     backend: Literal["daqp", "osqp"] = "daqp"
     plant: PlantSection
     controller_model: ControllerModelSection = ControllerModelSection()
@@ -269,8 +282,16 @@ def get_key(doc: dict, key: str) -> Any:
 
 
 def apply_overrides(doc: dict, overrides: list[str]) -> dict:
-    """Apply ``dotted.key=value`` overrides (:func:`set_key`), each value TOML."""
+    """Apply ``dotted.key=value`` overrides (:func:`set_key`), each value TOML; at most
+    :data:`MAX_OVERRIDES` of them, each at most :data:`MAX_OVERRIDE_CHARS` characters."""
+    if len(overrides) > MAX_OVERRIDES:
+        raise ExperimentError(f"--set: {len(overrides)} overrides; an experiment takes at most {MAX_OVERRIDES}")
     for item in overrides:
+        if not isinstance(item, str):
+            raise ExperimentError(f"--set needs KEY=VALUE text, got {item!r}")
+        if len(item) > MAX_OVERRIDE_CHARS:
+            raise ExperimentError(f"--set {item[:40]}...: {len(item)} characters; an override has at most "
+                                  f"{MAX_OVERRIDE_CHARS} characters")
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
@@ -283,14 +304,15 @@ def apply_overrides(doc: dict, overrides: list[str]) -> dict:
 
 
 def describe_validation_error(err: ValidationError) -> str:
-    """A pydantic error as 'unknown key ...' / 'key: message' items, joined by '; '."""
+    """A pydantic error as 'unknown key ...' / 'key = value: what' items, joined by '; '."""
     lines = []
     for e in err.errors():
         where = ".".join(str(p) for p in e["loc"])
         if e["type"] == "extra_forbidden":
             lines.append(f"unknown key {where!r}")
         else:
-            lines.append(f"{where}: {e['msg']}")
+            shown, what = error_text(e)
+            lines.append(f"{where}{'' if shown is None else ' = ' + shown}: {what}")
     return "; ".join(lines)
 
 
