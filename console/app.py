@@ -9,7 +9,13 @@ on as before; an open-loop command while a controller drives the plant gets
 409. Note that Python's JSON parser accepts ``NaN`` and ``Infinity`` literals
 in request bodies: every float field here refuses them (the gains are checked
 by their own schema, :mod:`controllers.gains`, which refuses them too; the
-adaptive gains by :class:`controllers.adaptive.AdaptiveGains`). A request for
+adaptive gains by :class:`controllers.adaptive.AdaptiveGains`). Numbers are
+strict (:data:`console.api_common.StrictNumber`, and the gain schemas alike):
+``true`` is not 1 and ``"1.5"`` not 1.5; integers and booleans likewise. Every
+error answer, the framework's own (malformed JSON, a body that is no object or
+not JSON, 404, 405) included, is ``{"detail": str}`` (:class:`ErrorResponse`),
+declared on every operation of the OpenAPI document; a body over 64 KiB gets 413
+before it is read (:mod:`console.request_limits`). A request for
 the adaptive controller's law while none runs gets 409; an unknown theta file
 404, a theta file of another plant or regressor 422 (theta untouched). While the
 emergency stop is engaged (``POST /api/estop``, latched until ``POST /api/estop/clear``)
@@ -21,6 +27,8 @@ are in :mod:`console.api_presets`.
 
 from __future__ import annotations
 
+import asyncio
+import json
 import logging
 import math
 from importlib import resources
@@ -32,10 +40,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from fastapi.utils import is_body_allowed_for_status_code
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, create_model
 
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains
-from controllers.goals import GoalScript
+from controllers.goals import MAX_SCRIPT_CHARS, MAX_SCRIPT_LINES, MIN_CYCLE_S, GoalScript
 from plant import LB_KG
 
 from console.control import (
@@ -48,23 +58,33 @@ from console.control import (
     weights_dict,
 )
 from console.goal import LiveGoal, build_sine, build_steps, parse_goal_text, resolve_joints
-from console.access import install_operator_token
+from console.access import AccessPolicy, install_access, install_operator_token
 from console.api_presets import presets_router
 from console.api_recordings import RerunWebViewer, recordings_router
 from console.presets import PresetStore
-from console.api_common import ErrorResponse, fault_names, finite_list
+from console.api_common import (
+    ERROR_RESPONSES,
+    ErrorResponse,
+    StrictBool,
+    StrictInt,
+    StrictNumber,
+    fault_names,
+    finite_list,
+    validation_message,
+)
 from console.api_experiments import ExperimentJobs, experiments_router
 from console.api_tuning import TuningJobs, tuning_router
 from console.api_hardware import hardware_router
 from console.api_run import run_router
-from console.runtime import EStopStatus, Runtime, ThetaFile, ThetaNotFoundError
+from console.request_limits import RequestSizeLimit
+from console.runtime import EStopStatus, LoopNotRespondingError, Runtime, ThetaFile, ThetaNotFoundError
 from console.telemetry import telemetry_router
 
 __all__ = ["create_app"]
 
 logger = logging.getLogger(__name__)
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+_ESTOP_WAIT_S = 5.0  # how long POST /api/estop waits for the loop to take it (it takes it within a tick)
 
 _WEB_MEDIA_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
 
@@ -80,6 +100,10 @@ class HealthResponse(BaseModel):
     controller: str = Field(description='the control mode: "open-loop" or a controller name')
     control_rate_hz: float = Field(description="control ticks per wall second over the last second (0 in open loop)")
     estop: bool = Field(False, description="whether the emergency stop is engaged (latched until cleared)")
+    loop_fault: str | None = Field(
+        None, description="the control loop's last unexpected exception; it put the plant in its safe state and "
+        "latched the e-stop (null: none since start)")
+    loop_faults: int = Field(0, description="iterations of the control loop that raised since start")
 
 
 class EStopRequest(BaseModel):
@@ -146,8 +170,8 @@ class PlantRequest(BaseModel):
 
 class PayloadRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"kg": 1.36}, {"lb": 1}]})
-    kg: FiniteFloat | None = Field(None, description="true payload in kg; 0 detaches it")
-    lb: FiniteFloat | None = Field(None, description="or the payload in pounds (the thesis's 0, 1, 2, 3 lb)")
+    kg: StrictNumber | None = Field(None, description="true payload in kg; 0 detaches it")
+    lb: StrictNumber | None = Field(None, description="or the payload in pounds (the thesis's 0, 1, 2, 3 lb)")
 
 
 class PayloadResponse(BaseModel):
@@ -157,7 +181,7 @@ class PayloadResponse(BaseModel):
 
 class CommandRequest(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"u": [35.0, 35.0]}]})
-    u: list[FiniteFloat] = Field(
+    u: list[StrictNumber] = Field(
         description="open-loop input: chamber pressures [p+ ..., p- ...] in kPa, or q_des in rad (Baxter)"
     )
 
@@ -193,15 +217,18 @@ class ControllerResponse(BaseModel):
 
 
 # The body of PATCH /api/gains, derived from the gain schemas (controllers.gains):
-# a new gain there shows up here. The values are checked by those schemas, so
-# that the messages name the gain and the joint.
+# a new gain there shows up here. The values are taken as sent (documented as a number
+# or a list of numbers) and checked by those schemas, strictly (no true/false, no
+# strings), so that the messages name the gain and the joint.
+_GAIN_VALUE = Annotated[Any, WithJsonSchema({"anyOf": [{"type": "array", "items": {"type": "number"}},
+                                                       {"type": "number"}, {"type": "null"}]})]
 GainsPatch = create_model(
     "GainsPatch",
     __config__=ConfigDict(
         extra="allow", json_schema_extra={"examples": [{"alpha": [10.0, 12.0, 10.0, 10.0]}, {"gamma": 0.0}]}
     ),
     **{
-        name: (list[float] | float | None, Field(None, description=f"{description}; one value per joint, or one for all"))
+        name: (_GAIN_VALUE, Field(None, description=f"{description}; one value per joint, or one for all"))
         for name, description in all_gain_fields().items()
     },
 )
@@ -295,17 +322,23 @@ class GoalRequest(BaseModel):
         },
     )
     kind: Literal["steps", "sine"] | None = Field(None, description="steps or sine (leave out with text)")
-    text: str | None = Field(None, description="a goal script in the text format of controllers.goals")
-    amplitude_deg: FiniteFloat = Field(20.0, description="step size or sine amplitude, deg")
-    hold_s: FiniteFloat = Field(4.0, description="steps: how long each goal is held, s")
-    period_s: FiniteFloat = Field(8.0, description="sine: period, s")
-    joints: list[int | str] | None = Field(
+    text: str | None = Field(
+        None, max_length=MAX_SCRIPT_CHARS,
+        description=f"a goal script in the text format of controllers.goals (at most {MAX_SCRIPT_CHARS} "
+        f"characters and {MAX_SCRIPT_LINES} lines)",
+    )
+    amplitude_deg: StrictNumber = Field(20.0, description="step size or sine amplitude, deg")
+    hold_s: StrictNumber = Field(
+        4.0, description=f"steps: how long each goal is held, s (at least {MIN_CYCLE_S / 2:g})"
+    )
+    period_s: StrictNumber = Field(8.0, description=f"sine: period, s (at least {MIN_CYCLE_S:g})")
+    joints: list[StrictInt | str] | None = Field(
         None, description="the joints that move: link numbers from 1 or joint names (default all)"
     )
-    offset_deg: FiniteFloat | list[FiniteFloat] = Field(
+    offset_deg: StrictNumber | list[StrictNumber] = Field(
         0.0, description="the goal of every joint between steps / about which the sine swings, deg"
     )
-    repeat: bool | None = Field(
+    repeat: StrictBool | None = Field(
         None, description="start over at the end (default: true for steps and sine, false for text)"
     )
 
@@ -325,25 +358,15 @@ def _finite(value: float) -> float:
     return float(value) if math.isfinite(value) else 0.0
 
 
-def _format_location(loc: tuple[Any, ...]) -> str:
-    """("body", "u", 2) -> "u[2]"."""
-    out = ""
-    for part in loc:
-        if part == "body" and not out:
-            continue
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out or "body"
-
-
-def _validation_message(err: RequestValidationError) -> str:
-    parts = []
-    for e in err.errors():
-        where = _format_location(tuple(e.get("loc", ())))
-        msg = e.get("msg", "invalid")
-        if e.get("type") == "finite_number":
-            msg = "must be a finite number (NaN and infinity are refused)"
-        parts.append(f"{where}: {msg}")
-    return "; ".join(parts) or "invalid request"
+def _http_detail(detail: Any) -> str:
+    """An HTTPException's detail as the one string of :class:`ErrorResponse` (a list or a
+    mapping, as FastAPI's own handlers would pass on, is written out as JSON text)."""
+    if isinstance(detail, str):
+        return detail
+    try:
+        return json.dumps(detail, default=str)
+    except (TypeError, ValueError):
+        return str(detail)
 
 
 def _read_web_file(name: str) -> bytes:
@@ -356,11 +379,13 @@ _ESTOP = {409: {"model": ErrorResponse, "description": "the emergency stop is en
 _COMMAND_CONFLICT = {409: {"model": ErrorResponse, "description": "a controller drives the plant (select open-loop "
                            "first), or the emergency stop is engaged (clear it first)"}}
 _NOT_ADAPTIVE = {409: {"model": ErrorResponse, "description": "no adaptive controller runs; select one first"}}
+_NOT_RESPONDING = {503: {"model": ErrorResponse, "description": "the control loop did not take the request in time"}}
 _NO_FILE = {404: {"model": ErrorResponse, "description": "no saved theta file of that name"}}
 
 
 def create_app(
-    runtime: Runtime, viewer_url: str | None, *, token: str | None = None, presets: PresetStore | None = None
+    runtime: Runtime, viewer_url: str | None, *, token: str | None = None, presets: PresetStore | None = None,
+    policy: AccessPolicy | None = None,
 ) -> FastAPI:
     """The console's FastAPI app, serving ``runtime`` and pointing at ``viewer_url``.
 
@@ -371,13 +396,17 @@ def create_app(
         token: the operator token; when given, every state-changing request needs it
             (401 without; :mod:`console.access`). None: no token (loopback only).
         presets: where presets are saved (default ``recordings/presets``, :mod:`console.presets`).
+        policy: the console's whole access boundary (Host allow-list, Origin checks, the token;
+            :mod:`console.access`), as ``softarm serve`` builds it; it replaces ``token``.
     """
     app = FastAPI(
         title="softarm console",
         version="0.1.0",
         summary="Watch and command a simulated soft arm in real time.",
         docs_url=None,  # served below from the installed swagger-ui files: no CDN, works offline
+        responses=ERROR_RESPONSES,  # every operation declares {"detail": str} for 422 and 413
     )
+    app.add_middleware(RequestSizeLimit)  # 413 for a body over 64 KiB (console.request_limits)
     app.mount("/docs-static", StaticFiles(directory=str(swagger_ui_bundle.swagger_ui_path)), name="docs-static")
 
     @app.get("/docs", include_in_schema=False)
@@ -392,12 +421,35 @@ def create_app(
 
     app.state.runtime = runtime
     app.state.viewer_url = viewer_url
-    if token is not None:
+    if policy is not None:
+        install_access(app, policy)
+    elif token is not None:
         install_operator_token(app, token)
 
     @app.exception_handler(RequestValidationError)
-    async def _on_invalid(_request: Request, err: RequestValidationError) -> JSONResponse:
-        return JSONResponse(status_code=422, content={"detail": _validation_message(err)})
+    async def _on_invalid(request: Request, err: RequestValidationError) -> JSONResponse:
+        message = validation_message(err.errors(), request.headers.get("content-type"))
+        return JSONResponse(status_code=422, content={"detail": message})
+
+    @app.exception_handler(ValidationError)
+    async def _on_pydantic_error(_request: Request, err: ValidationError) -> JSONResponse:
+        # a model built inside a route from what a request or a file gave (a ValueError: 422)
+        return JSONResponse(status_code=422, content={"detail": f"{err.title}: {validation_message(err.errors())}"})
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _on_http_error(_request: Request, err: StarletteHTTPException) -> Response:
+        # the framework's 404 and 405 and the routes' own: always {"detail": str}
+        headers = getattr(err, "headers", None)
+        if not is_body_allowed_for_status_code(err.status_code):
+            return Response(status_code=err.status_code, headers=headers)
+        return JSONResponse(status_code=err.status_code, content={"detail": _http_detail(err.detail)},
+                            headers=headers)
+
+    @app.exception_handler(Exception)
+    async def _on_internal_error(_request: Request, err: Exception) -> JSONResponse:
+        # a bug: the body still has the declared shape (the server logs the traceback)
+        return JSONResponse(status_code=500, content={"detail": f"internal error ({type(err).__name__}); "
+                                                                "see the server's log"})
 
     @app.exception_handler(ValueError)
     async def _on_value_error(_request: Request, err: ValueError) -> JSONResponse:
@@ -414,6 +466,10 @@ def create_app(
     @app.exception_handler(AdaptiveInactiveError)
     async def _on_not_adaptive(_request: Request, err: AdaptiveInactiveError) -> JSONResponse:
         return JSONResponse(status_code=409, content={"detail": str(err)})
+
+    @app.exception_handler(LoopNotRespondingError)
+    async def _on_loop_not_responding(_request: Request, err: LoopNotRespondingError) -> JSONResponse:
+        return JSONResponse(status_code=503, content={"detail": f"{err}; the robot's heartbeat timeout vents it"})
 
     @app.exception_handler(ThetaNotFoundError)
     async def _on_no_theta_file(_request: Request, err: ThetaNotFoundError) -> JSONResponse:
@@ -453,6 +509,8 @@ def create_app(
             controller=runtime.controller,
             control_rate_hz=_finite(snap.control.control_rate_hz),
             estop=snap.estop,
+            loop_fault=snap.loop_fault,
+            loop_faults=snap.loop_faults,
         )
 
     @app.get("/api/state", response_model=StateResponse, tags=["status"])
@@ -488,14 +546,22 @@ def create_app(
         """Whether the emergency stop is engaged, since when (sim time) and why."""
         return _estop_response(runtime.estop_status())
 
-    @app.post("/api/estop", response_model=EStopResponse, responses=_REFUSED, tags=["run control"])
-    def engage_estop(body: EStopRequest | None = None) -> EStopResponse:
+    @app.post("/api/estop", response_model=EStopResponse, responses={**_REFUSED, **_NOT_RESPONDING},
+              tags=["run control"])
+    async def engage_estop(body: EStopRequest | None = None) -> EStopResponse:
         """Engage the emergency stop, within one control period: vent every chamber to 0 kPa
         (pneumatic plants) or hold q_des at the measured q (Baxter), every tick, with the
         controller not stepped and the goal stopped. It latches until POST /api/estop/clear."""
-        return _estop_response(runtime.engage_estop(body.reason if body is not None else "operator"))
+        # On the event loop, not in the thread pool: it never waits behind other requests.
+        future = runtime.request_estop(body.reason if body is not None else "operator")
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(future), timeout=_ESTOP_WAIT_S)
+        except TimeoutError:
+            raise LoopNotRespondingError(
+                f"the control loop did not take the e-stop within {_ESTOP_WAIT_S:g} s") from None
+        return _estop_response(runtime.estop_status())
 
-    @app.post("/api/estop/clear", response_model=EStopResponse, tags=["run control"])
+    @app.post("/api/estop/clear", response_model=EStopResponse, responses=_NOT_RESPONDING, tags=["run control"])
     def clear_estop() -> EStopResponse:
         """Release the emergency stop: the controller restarts from the input the plant holds and
         its mode resumes; the goal stays stopped (start it again)."""

@@ -1,6 +1,6 @@
 """`softarm bench --bridge`: the console's control loop through rosbridge, beside the simulator.
 
-Two phases, measured one after the other in one run on the same machine:
+Two phases, measured one after the other in one run on the same machine, then the e-stop:
 
 1. **simulated**: the console's :class:`~console.runtime.Runtime` on a
    :class:`~plant.simulator.SimulatedPlant`, real time, the chosen controller
@@ -16,11 +16,19 @@ in the bridge), the watchdog's fault events, the robot's view of the commands (t
 rate, heartbeat timeouts) and, once the loop is stopped, the command latency: a
 probe of ``probe_writes`` writes, each timed from ``HardwarePlant.write`` to the
 emulator's receipt (one machine, one monotonic clock). Ratios are bridge / simulated.
+
+3. **e-stop** (still through the bridge, the loop running): ``estop_tries`` times the
+   operator's e-stop (:meth:`Runtime.engage_estop`) with the chambers held well above
+   0 kPa by the controller (:func:`estop_trials`): the time from the request to the
+   robot's receipt of the safe state (every chamber 0 kPa; Baxter: the hold), median and
+   worst, and whether the first command sent after each request was the safe state
+   itself rather than a rate-limited step toward it.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -36,9 +44,9 @@ from plant import PLANT_NAMES
 from plant.hardware.config import example_path, load_hardware_config
 from plant.hardware.emulator_process import EmulatorProcess
 from plant.hardware.plant import HardwarePlant
-from plant.interface import Command
+from plant.interface import Command, InputKind
 
-__all__ = ["BridgeBenchConfig", "run_bridge_bench", "format_bridge_bench"]
+__all__ = ["BridgeBenchConfig", "run_bridge_bench", "format_bridge_bench", "estop_trials"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,7 @@ class BridgeBenchConfig:
     amplitude_deg: float = 20.0
     hold_s: float = 2.0
     probe_writes: int = 200
+    estop_tries: int = 20
 
     def __post_init__(self) -> None:
         if self.plant not in PLANT_NAMES:
@@ -63,6 +72,8 @@ class BridgeBenchConfig:
                 raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
         if self.probe_writes < 10:
             raise ValueError(f"probe_writes must be at least 10, got {self.probe_writes}")
+        if self.estop_tries < 1:
+            raise ValueError(f"estop_tries must be at least 1, got {self.estop_tries}")
 
 
 Progress = Callable[[str, float, float], None]
@@ -129,9 +140,129 @@ def _command_latency(hp: HardwarePlant, emulator: EmulatorProcess, writes: int) 
             "writes": writes}
 
 
+def _driven_again(rt: Runtime, hp: HardwarePlant, emulator: EmulatorProcess, since_perf: float,
+                   refill_kpa: float, deadline: float) -> int:
+    """Wait until the controller drives the robot again after ``since_perf``: a command of
+    the loop has reached it and, on a pneumatic arm, its chambers hold ``refill_kpa`` on
+    average. A watchdog latch meanwhile (a sensor stalled on a loaded machine: the plant
+    vents and nothing refills) is cleared as soon as its cause is gone; returns how many."""
+    clears = 0
+    n = rt.info.n_joints
+    while True:
+        if hp.watchdog.latched and hp.clear_fault()[0]:
+            clears += 1
+        got = emulator.commands_after(since_perf, 1)
+        if got and (hp.info.input_kind is not InputKind.PRESSURE
+                    or float(np.mean(emulator.sim_state()[2 * n:])) >= refill_kpa):
+            return clears
+        if time.perf_counter() > deadline:
+            raise RuntimeError(f"the controller did not drive {rt.info.name} again after the e-stop "
+                               f"(watchdog: {hp.watchdog.reason or 'quiet'})")
+        time.sleep(0.005)
+
+
+def estop_trials(rt: Runtime, hp: HardwarePlant, emulator: EmulatorProcess, tries: int = 20, *,
+                 refill_kpa: float = 20.0, held_messages: int = 3, timeout_s: float = 10.0) -> list[dict[str, Any]]:
+    """Engage and clear the operator's e-stop ``tries`` times on ``rt``, a running Runtime
+    on ``hp`` over rosbridge to ``emulator``, each once the controller holds the chambers
+    at ``refill_kpa`` on average again (Baxter: once it commands again), and each held
+    until the robot has received ``held_messages`` commands from the safe state on.
+
+    The commands are told apart by their heartbeats, which number them in the order sent:
+    one already on its way when the request is made is no answer to it. Per try:
+
+    - ``latency_s``: from the request to the robot's receipt of the safe state (0 kPa on
+      every chamber; Baxter: the hold the plant holds once the e-stop is engaged);
+    - ``first`` (the input, kPa / rad) and ``first_is_safe``: the first command sent after
+      the request, and whether it was the safe state itself;
+    - ``before_safe``: commands sent after the request but before the safe state (the
+      control tick under way when the request came: the loop takes it at its next iteration);
+    - ``held_safe``: whether every command from the safe state on, while engaged, was it;
+    - ``in_flight``: commands sent before the request and received after it;
+    - ``watchdog_clears``: watchdog latches cleared while waiting for the refill.
+
+    Raises:
+        RuntimeError: the safe state did not reach the robot, or the controller did not
+            drive it again, within ``timeout_s``.
+    """
+    results = []
+    since = time.perf_counter()
+    quiet = _EStopLogFilter()
+    runtime_log = logging.getLogger("console.runtime")
+    runtime_log.addFilter(quiet)  # the e-stops asked for here: summed up by the caller, not logged one by one
+    try:
+        for _ in range(tries):
+            results.append(_estop_trial(rt, hp, emulator, since, refill_kpa, held_messages, timeout_s))
+            since = time.perf_counter()
+    finally:
+        runtime_log.removeFilter(quiet)
+    return results
+
+
+class _EStopLogFilter(logging.Filter):
+    """Drops the runtime's one-line warnings of an e-stop engaged and cleared."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(("EMERGENCY STOP engaged", "emergency stop cleared"))
+
+
+def _estop_trial(rt: Runtime, hp: HardwarePlant, emulator: EmulatorProcess, since: float, refill_kpa: float,
+                 held_messages: int, timeout_s: float) -> dict[str, Any]:
+    """One try of :func:`estop_trials`: wait for the refill after ``since``, engage, wait for
+    the safe state ``held_messages`` times at the robot, clear."""
+    clears = _driven_again(rt, hp, emulator, since, refill_kpa, time.perf_counter() + timeout_s)
+    heartbeat = hp.heartbeat  # the commands numbered above it are sent after the request
+    t0 = time.perf_counter()
+    rt.engage_estop("bench: e-stop latency")
+    safe = np.zeros(hp.info.n_inputs) if hp.info.input_kind is InputKind.PRESSURE else rt.command
+
+    def is_safe(c: dict) -> bool:
+        return c["u"] is not None and bool(np.allclose(c["u"], safe, rtol=0.0, atol=1e-9))
+
+    deadline = t0 + timeout_s
+    while True:
+        got = emulator.commands_after(t0, None)
+        after = [c for c in got if c["heartbeat"] is not None and c["heartbeat"] > heartbeat]
+        hit = next((i for i, c in enumerate(after) if is_safe(c)), None)
+        if hit is not None and len(after) - hit >= held_messages:
+            break
+        if time.perf_counter() > deadline:
+            rt.clear_estop()
+            raise RuntimeError(f"the safe state did not reach the robot {held_messages} times within {timeout_s:g} s")
+        time.sleep(0.002)  # the arrival times are the emulator's: polling adds nothing to them
+    rt.clear_estop()
+    return {
+        "latency_s": after[hit]["perf_s"] - t0,
+        "first": after[0]["u"],
+        "first_is_safe": hit == 0,
+        "before_safe": hit,
+        "held_safe": all(is_safe(c) for c in after[hit:]),
+        "in_flight": len(got) - len(after),
+        "watchdog_clears": clears,
+    }
+
+
+def _estop_summary(trials: list[dict[str, Any]], hp: HardwarePlant) -> dict[str, Any]:
+    ms = np.asarray([t["latency_s"] for t in trials]) * 1e3
+    return {
+        "tries": len(trials),
+        "safe_state": "vent" if hp.info.input_kind is InputKind.PRESSURE else "hold",
+        "command_period_ms": hp.write_period_s * 1e3,
+        "median_ms": float(np.median(ms)),
+        "worst_ms": float(ms.max()),
+        "latencies_ms": [float(v) for v in ms],
+        "every_first_message_safe": all(t["first_is_safe"] for t in trials),
+        "first_messages_safe": sum(t["first_is_safe"] for t in trials),
+        "ticks_under_way_first": sum(t["before_safe"] for t in trials),
+        "every_hold_safe": all(t["held_safe"] for t in trials),
+        "in_flight": sum(t["in_flight"] for t in trials),
+        "watchdog_clears": sum(t["watchdog_clears"] for t in trials),
+    }
+
+
 def run_bridge_bench(cfg: BridgeBenchConfig, *, json_path: Path | None = None,
                      on_progress: Progress | None = None) -> dict[str, Any]:
-    """Both phases (module docstring); the results as a dict (also written to ``json_path``).
+    """The phases of the module docstring; the results as a dict (also written to ``json_path``).
 
     Raises:
         RuntimeError: the emulator or the bridge did not come up, or a probe command was lost.
@@ -153,6 +284,7 @@ def run_bridge_bench(cfg: BridgeBenchConfig, *, json_path: Path | None = None,
                 status = hp.hardware_status()
                 robot = emulator.stats()
                 span = time.perf_counter() - t0
+                estop = _estop_summary(estop_trials(rt, hp, emulator, cfg.estop_tries), hp)
             bridge["topics"] = status["topics"]
             bridge["watchdog"] = {"fault_events": status["fault_events"], "reason": status["reason"]}
             bridge["robot"] = {
@@ -162,6 +294,7 @@ def run_bridge_bench(cfg: BridgeBenchConfig, *, json_path: Path | None = None,
             }
             if hp.watchdog.latched:
                 hp.clear_fault()
+            bridge["estop"] = estop
             bridge["command_latency"] = _command_latency(hp, emulator, cfg.probe_writes)
         finally:
             hp.close()
@@ -209,6 +342,14 @@ def format_bridge_bench(doc: dict[str, Any]) -> str:
     lines.append("")
     lines.append(f"command latency, write -> robot receives ({lat['writes']} probes, loop stopped): "
                  f"p50 {lat['p50_ms']:.2f} ms, p95 {lat['p95_ms']:.2f} ms, max {lat['max_ms']:.2f} ms")
+    e = hw["estop"]
+    lines.append(f"e-stop, request -> robot receives the safe state ({e['safe_state']}, {e['tries']} tries): "
+                 f"median {e['median_ms']:.2f} ms, worst {e['worst_ms']:.2f} ms "
+                 f"(command period {e['command_period_ms']:.2f} ms); first command after the request the safe "
+                 f"state itself: {e['first_messages_safe']}/{e['tries']}"
+                 + ("" if e["every_first_message_safe"] else
+                    f" (before it in the others: {e['ticks_under_way_first']} command(s) of a control tick under way)")
+                 + ("" if e["every_hold_safe"] else "; NOT held: another command followed the safe state"))
     robot = hw["robot"]
     lines.append(f"the robot received {robot['commands_per_s']:.1f} commands/s; heartbeat timeouts: "
                  f"{robot['heartbeat_stale_events']}; watchdog fault events: {hw['watchdog']['fault_events']}"

@@ -40,6 +40,7 @@ import asyncio
 import json
 import os
 import platform
+import secrets
 import signal
 import subprocess
 import sys
@@ -53,10 +54,11 @@ from typing import Any
 import httpx
 import numpy as np
 
+from console.access import TOKEN_HEADER
 from console.deadline import HISTOGRAM_BIN_US, HISTOGRAM_BINS, histogram_spread
 from console.ports import free_port
 
-__all__ = ["LoadConfig", "run_load_bench", "format_load_bench", "DEADLINE_TARGET"]
+__all__ = ["LoadConfig", "BenchServer", "run_load_bench", "format_load_bench", "DEADLINE_TARGET"]
 
 DEADLINE_TARGET = 0.995
 """The fraction of deadlines a console under load should meet (at 300 Hz)."""
@@ -133,27 +135,29 @@ class _Sleeper:
             return None
 
 
-class _Server:
+class BenchServer:
     """``softarm serve`` in a subprocess on free loopback ports; a context manager."""
 
     def __init__(self, cfg: LoadConfig) -> None:
         self.port = free_port()
         self.viser_port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
+        self.token = secrets.token_urlsafe(24)
+        self.headers = {TOKEN_HEADER: self.token}  # what every request of the bench's clients carries
         self._cfg = cfg
         self._log = tempfile.NamedTemporaryFile("w+", prefix="softarm-bench-load-", suffix=".log", delete=False)
         # the server records as a real console does, into a folder of its own (removed afterwards)
         self._recordings = tempfile.TemporaryDirectory(prefix="softarm-bench-load-recordings-")
         self._proc: subprocess.Popen | None = None
 
-    def __enter__(self) -> _Server:
+    def __enter__(self) -> BenchServer:
         env = dict(os.environ)
         env["OPENBLAS_NUM_THREADS"] = "1"
-        env.pop("SOFTARM_TOKEN", None)  # loopback, no token: the bench's PATCHes must pass
+        env.pop("SOFTARM_TOKEN", None)  # the token is the one given here: the bench's PATCHes carry it
         cmd = [
             sys.executable, "-m", "console.cli", "serve", "--plant", self._cfg.plant,
             "--controller", self._cfg.controller, "--host", "127.0.0.1", "--port", str(self.port),
-            "--viser-port", str(self.viser_port), "--recordings-dir", self._recordings.name,
+            "--viser-port", str(self.viser_port), "--recordings-dir", self._recordings.name, "--token", self.token,
         ]
         self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + _START_TIMEOUT_S
@@ -289,12 +293,13 @@ async def _viser_reader(url: str, start_at: float, stop_at: float, load: _Load) 
         load.viser_error = f"{type(err).__name__}: {err}"
 
 
-async def _api_driver(base_url: str, rate_hz: float, start_at: float, stop_at: float, load: _Load) -> None:
+async def _api_driver(base_url: str, rate_hz: float, start_at: float, stop_at: float, load: _Load,
+                      headers: dict[str, str]) -> None:
     """Requests on a fixed schedule (request i at ``start_at + i / rate_hz``), at most
     ``_MAX_IN_FLIGHT`` at once: a server that falls behind lowers the achieved rate."""
     loop = asyncio.get_running_loop()
     limits = httpx.Limits(max_connections=_MAX_IN_FLIGHT, max_keepalive_connections=_MAX_IN_FLIGHT)
-    async with httpx.AsyncClient(base_url=base_url, timeout=10.0, limits=limits) as client:
+    async with httpx.AsyncClient(base_url=base_url, timeout=10.0, limits=limits, headers=headers) as client:
         gains = (await client.get("/api/gains")).json()
         slots = asyncio.Semaphore(_MAX_IN_FLIGHT)
         pending: set[asyncio.Task] = set()
@@ -355,7 +360,7 @@ async def _progress(stop_at: float, duration_s: float, load: _Load, on_progress:
 
 
 async def _run_load(
-    server: _Server, cfg: LoadConfig, on_progress: Callable[[float, dict], None] | None
+    server: BenchServer, cfg: LoadConfig, on_progress: Callable[[float, dict], None] | None
 ) -> _Load:
     """The load phase: the clients connect, and ``cfg.duration_s`` later it ends; what they
     saw from ``_CONNECT_S`` after the start on is counted (the connections are open by then)."""
@@ -366,7 +371,8 @@ async def _run_load(
     stop_at = start_at + cfg.duration_s
     tasks = [asyncio.ensure_future(_ws_reader(ws_url, start_at, stop_at, load, i)) for i in range(cfg.clients)]
     tasks += [asyncio.ensure_future(_viser_reader(server.viser_url, start_at, stop_at, load)) for _ in range(cfg.viser_clients)]
-    tasks.append(asyncio.ensure_future(_api_driver(server.base_url, cfg.request_rate_hz, start_at, stop_at, load)))
+    tasks.append(asyncio.ensure_future(_api_driver(server.base_url, cfg.request_rate_hz, start_at, stop_at, load,
+                                                   server.headers)))
     tasks.append(asyncio.ensure_future(_reset_and_read(server, start_at, stop_at, load)))
     if on_progress is not None:
         tasks.append(asyncio.ensure_future(_progress(stop_at, cfg.duration_s, load, on_progress)))
@@ -374,11 +380,11 @@ async def _run_load(
     return load
 
 
-async def _reset_and_read(server: _Server, start_at: float, stop_at: float, load: _Load) -> None:
+async def _reset_and_read(server: BenchServer, start_at: float, stop_at: float, load: _Load) -> None:
     """Start the loop's statistics over when the measured stretch starts, and read them (with
     the histograms) when it ends, while the clients are still connected."""
     loop = asyncio.get_running_loop()
-    async with httpx.AsyncClient(base_url=server.base_url, timeout=10.0) as client:
+    async with httpx.AsyncClient(base_url=server.base_url, timeout=10.0, headers=server.headers) as client:
         await asyncio.sleep(max(start_at - loop.time(), 0.0))
         response = await client.post("/api/loop/reset")
         response.raise_for_status()
@@ -414,7 +420,7 @@ def run_load_bench(
     """
     if cfg.duration_s <= 0 or cfg.baseline_s <= 0:
         raise ValueError(f"duration and baseline must be > 0 s, got {cfg.duration_s}, {cfg.baseline_s}")
-    with _Server(cfg) as server, httpx.Client(base_url=server.base_url, timeout=10.0) as client:
+    with BenchServer(cfg) as server, httpx.Client(base_url=server.base_url, timeout=10.0, headers=server.headers) as client:
         time.sleep(cfg.warm_up_s)  # the first ticks after the start are not the steady state
         # idle
         progress = on_phase("idle", cfg.baseline_s) if on_phase else None

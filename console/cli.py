@@ -4,12 +4,14 @@ Subcommands (each an ``add_<name>_parser`` function that registers its
 arguments and a handler)::
 
     softarm serve [--plant grub|king-louie|baxter] [--controller ct-mpc|open-loop|...]
-                  [--host 127.0.0.1] [--token TOKEN] [--port 8000] [--viser-port 8080]
+                  [--host 127.0.0.1] [--token TOKEN | --no-token] [--allow-host NAME ...]
+                  [--port 8000] [--viser-port 8080]
                   [--recordings-dir DIR] [--no-record] [-v]
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
     softarm bench --load [--duration 60] [--baseline-s 20] [--json FILE]
     softarm bench --bridge [--plant king-louie] [--controller ct-mpc] [--duration 20] [--json FILE]
+    softarm bench --estop [--readers 60] [--tries 20] [--json FILE]
     softarm recordings list [DIR]          (default DIR: recordings/)
     softarm recordings show FILE [--json]
     softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
@@ -50,10 +52,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     """Run the console until Ctrl-C / SIGTERM."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
 
-    from console.access import TOKEN_ENV, AccessError, check_serve_access
+    from console.access import TOKEN_ENV, AccessError, AccessPolicy, serve_token
 
+    given = args.token or os.environ.get(TOKEN_ENV)
     try:  # before anything starts: a console on the network without a token never comes up
-        token = check_serve_access(args.host, args.token or os.environ.get(TOKEN_ENV))
+        token = serve_token(args.host, given, no_token=args.no_token)
+        AccessPolicy.for_serve(args.host, token, allow_hosts=args.allow_host)  # a bad --allow-host
     except AccessError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 2
@@ -79,12 +83,22 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     def on_ready(urls: ServeUrls) -> None:
         where = f" (the real robot of {args.hardware})" if args.hardware else ""
         print(f"softarm console: {args.plant}{where}, controller {args.controller}", flush=True)
-        print(f"  operator page: {urls.console_url}", flush=True)
-        print(f"  3D view:       {urls.viser_url}", flush=True)
+        # a token softarm serve made is printed in the page's URL (the operator has no other way to
+        # learn it); one the operator gave is never echoed (logs are read by others)
+        page = urls.operator_url if token is not None and not given else urls.console_url
+        print(f"  operator page: {page}", flush=True)
+        print(f"  3D view:       {urls.viser_url}{' (view-only; the operator page passes the token)' if token else ''}",
+              flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
         print(f"  recordings:    {'off (--no-record)' if args.no_record else args.recordings_dir + '/'}", flush=True)
         if token is not None:
-            print("  operator token required for every change (view-only without it)", flush=True)
+            how = ("open the operator page's URL above" if not given
+                   else "open the operator page with ?token=<your token>, or type it in the page")
+            print(f"  operator token required for every change (view-only without it): {how}, or send it as "
+                  "'Authorization: Bearer <token>'", flush=True)
+        else:
+            print("  no operator token (--no-token): every page of this computer's users may change the plant",
+                  flush=True)
         print("Press Ctrl-C to stop.", flush=True)
 
     try:
@@ -92,6 +106,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             args.plant, controller=args.controller, host=args.host, port=args.port,
             viser_port=args.viser_port, on_ready=on_ready, token=token,
             recordings_dir=args.recordings_dir, record=not args.no_record, hardware=hardware,
+            allow_hosts=args.allow_host,
         )
     except PortInUseError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
@@ -131,12 +146,22 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--host", default="127.0.0.1",
-        help="interface to listen on (default: %(default)s); any other needs --token",
+        help="interface to listen on (default: %(default)s); beyond loopback every read needs the token too",
     )
     p.add_argument(
         "--token", default=None, metavar="TOKEN",
-        help="operator token (at least 16 characters; default: $SOFTARM_TOKEN): every change over HTTP "
-        "or in viser needs it, reading stays open; required when --host is not loopback",
+        help="operator token (at least 16 characters; default: $SOFTARM_TOKEN, else a random one made at start "
+        "and printed in the operator page's URL): every change over HTTP or in viser needs it; reading stays "
+        "open on loopback and needs it beyond",
+    )
+    p.add_argument(
+        "--no-token", action="store_true",
+        help="no operator token (loopback only): every page this computer's users open may change the plant",
+    )
+    p.add_argument(
+        "--allow-host", action="append", default=[], metavar="NAME",
+        help="accept requests for this Host name too (repeatable), e.g. the lab PC's name on the network; "
+        "loopback names and --host are always accepted, any other Host gets 403 (DNS rebinding)",
     )
     p.add_argument(
         "--port", type=int, default=8000, help="REST API and operator page port (default: %(default)s)"
@@ -312,13 +337,35 @@ def _cmd_bench_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_estop(args: argparse.Namespace) -> int:
+    """The REST e-stop's latency with the API busy (console.bench_estop)."""
+    import json
+
+    from console.bench_estop import EStopBenchConfig, format_estop_bench, run_estop_bench
+
+    try:
+        cfg = EStopBenchConfig(readers=args.readers, tries=args.tries)
+        doc = run_estop_bench(cfg)
+    except (RuntimeError, ValueError) as err:
+        print(f"softarm bench --estop: {err}", file=sys.stderr)
+        return 1
+    print(format_estop_bench(doc))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=2)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     """Controller step times and simulator speed, side by side in one run."""
     from pathlib import Path
 
-    if args.load and args.bridge:
-        print("softarm bench: --load and --bridge are two benchmarks; pick one", file=sys.stderr)
+    if sum((args.load, args.bridge, args.estop)) > 1:
+        print("softarm bench: --load, --bridge and --estop are separate benchmarks; pick one", file=sys.stderr)
         return 2
+    if args.estop:
+        return _cmd_bench_estop(args)
     if args.load:
         return _cmd_bench_load(args)
     if args.bridge:
@@ -361,6 +408,13 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
         help="instead: the console's control loop on the simulator, then through rosbridge to the hardware "
         "emulator in its own process; deadlines, sensor and command latency side by side (console.bench_bridge)",
     )
+    p.add_argument(
+        "--estop", action="store_true",
+        help="instead: run `softarm serve` and time POST /api/estop with --readers reads in flight, beside a "
+        "read from the worker pool (console.bench_estop)",
+    )
+    p.add_argument("--readers", type=int, default=60, help="--estop: reads kept in flight (default: %(default)s)")
+    p.add_argument("--tries", type=int, default=20, help="--estop: e-stops timed (default: %(default)s)")
     p.add_argument("--plant", choices=PLANT_CHOICES, help="--bridge: the robot (king-louie)")
     p.add_argument("--controller", help="--bridge: the control mode (ct-mpc)")
     p.add_argument("--duration", type=float, default=None, metavar="S",

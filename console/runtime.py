@@ -37,6 +37,13 @@ gains) are still taken but reach the plant only after :meth:`Runtime.clear_estop
 when the controller is reset to the input the plant holds and its mode resumes (the
 goal stays stopped). Open-loop commands and new goals are refused meanwhile
 (:class:`~console.control.EStopEngagedError`); a plant reset or switch keeps it engaged.
+:meth:`Runtime.request_estop` parks the same request without waiting for it (viser's
+event loop and the REST route use it, so neither waits behind other work).
+
+Faults of the loop itself: an unexpected exception in an iteration of the loop thread does
+not end it: the plant is put in its safe state, the e-stop latches with the fault as its
+reason (``Snapshot.loop_fault`` keeps the last one, ``loop_faults`` counts them), and the
+e-stop requests keep being taken at every iteration.
 
 Pause: :meth:`Runtime.pause` freezes the simulation (physics, controller ticks and the
 goal script all stand still in sim time; the plant holds its input) until
@@ -78,7 +85,7 @@ from controllers.goals import GoalEvent, GoalScript
 from controllers.theta import ThetaFileError, read_theta_file, save_theta
 from plant import LB_KG, PLANT_NAMES, load_model
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo
-from plant.model import ArmModel, validate_payload
+from plant.model import PAYLOAD_TOLERANCE_KG, ArmModel, payload_limit_text, validate_payload
 from plant.simulator import SimulatedPlant
 
 from console.control import (
@@ -111,6 +118,7 @@ __all__ = [
     "ThetaHistory",
     "ThetaFile",
     "ThetaNotFoundError",
+    "LoopNotRespondingError",
     "Runtime",
     "PlantFactory",
     "ModelFactory",
@@ -138,8 +146,15 @@ _THETA_HISTORY_S = 60.0
 # How long a caller waits for the loop thread to run its request (the loop takes one at every
 # iteration, about a millisecond plus a controller step).
 _LOOP_CALL_TIMEOUT_S = 5.0
+# A fault of the loop thread is logged at most this often (a fault may recur every iteration), s.
+_FAULT_LOG_PERIOD_S = 5.0
 # Names of theta files: letters, digits, '.', '_', '-'; no path separators, no leading dot.
 _THETA_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
+
+
+class LoopNotRespondingError(RuntimeError):
+    """The loop thread did not take a request in time (it stalls or is gone); the robot's own
+    heartbeat timeout is then what makes it safe."""
 
 
 class ThetaNotFoundError(LookupError):
@@ -210,6 +225,9 @@ class Snapshot:
         estop: whether the emergency stop is engaged.
         paused: whether the simulation is paused (:meth:`Runtime.pause`).
         last_goal_event: the goal script's last payload event carried out (sim time), or None.
+        loop_fault: the loop thread's last unexpected exception ("Type: message"), or None; it
+            latched the e-stop (:meth:`Runtime._on_loop_fault`).
+        loop_faults: how many iterations of the loop thread raised since it started.
     """
 
     plant: str
@@ -227,6 +245,8 @@ class Snapshot:
     estop: bool = False
     paused: bool = False
     last_goal_event: GoalEvent | None = None
+    loop_fault: str | None = None
+    loop_faults: int = 0
 
 
 @dataclass(frozen=True)
@@ -351,8 +371,9 @@ def validate_command(u: object, info: PlantInfo) -> np.ndarray:
 
 def validate_payload_kg(kg: object, info: PlantInfo) -> float:
     """``kg`` as a float in ``0 .. info.max_payload_kg``, or a ValueError saying
-    why not (:func:`plant.model.validate_payload`, the plant's own check)."""
-    return min(validate_payload(kg, info.max_payload_kg, info.name), info.max_payload_kg)
+    why not (:func:`plant.model.validate_payload`, the plant's own check: a number, not a
+    bool or a string; up to half a gram above the maximum is taken as the maximum)."""
+    return validate_payload(kg, info.max_payload_kg, info.name)
 
 
 
@@ -468,6 +489,9 @@ class Runtime:
         self._estop_written_s = -math.inf  # wall time of its last write (throttled on hardware)
         self._paused = False  # written under the sim lock, read by the loop under it
         self._last_goal_event: GoalEvent | None = None  # published under the pub lock
+        self._loop_fault: str | None = None  # the loop thread's last unexpected exception (pub lock)
+        self._loop_faults = 0
+        self._fault_logged_s = -math.inf
 
         with self._pub_lock:
             self._reset_published_locked()
@@ -581,6 +605,8 @@ class Runtime:
                 estop=self._estop_engaged,
                 paused=self._paused,
                 last_goal_event=self._last_goal_event,
+                loop_fault=self._loop_fault,
+                loop_faults=self._loop_faults,
             )
 
     def reset_control_stats(self) -> None:
@@ -732,14 +758,20 @@ class Runtime:
 
         Engaging it again while engaged changes nothing (it keeps its time and reason).
         """
-        status = self._request_estop(True, str(reason or "operator"))
+        status = self._await_estop(self.request_estop(reason))
         logger.warning("EMERGENCY STOP engaged on %s (%s)", self.plant, status.reason)
         return status
+
+    def request_estop(self, reason: str = "operator") -> concurrent.futures.Future:
+        """Engage the emergency stop without waiting: the request is parked for the loop's next
+        iteration (within one physics step) and the returned future completes once the loop has
+        taken it. For callers that must not block (viser's event loop, an async route)."""
+        return self._park_estop(True, str(reason or "operator"))
 
     def clear_estop(self) -> EStopStatus:
         """Release the emergency stop: the controller is reset to the input the plant holds and
         its mode resumes; the goal stays stopped. Clearing a released one changes nothing."""
-        status = self._request_estop(False, "")
+        status = self._await_estop(self._park_estop(False, ""))
         logger.warning("emergency stop cleared on %s", self.plant)
         return status
 
@@ -755,17 +787,21 @@ class Runtime:
         why = f" ({reason})" if engaged and reason else ""
         return f"the emergency stop is engaged{when}{why}; POST /api/estop/clear first"
 
-    def _request_estop(self, engage: bool, reason: str) -> EStopStatus:
+    def _park_estop(self, engage: bool, reason: str) -> concurrent.futures.Future:
+        """Park an e-stop request for the loop thread; without a running loop, take it here."""
         future: concurrent.futures.Future = concurrent.futures.Future()
         with self._estop_lock:
             self._estop_requests.append((engage, reason, future))
         if not self.running:
             with self._sim_lock:
                 self._apply_estop_requests(self._sim, self._loop)
+        return future
+
+    def _await_estop(self, future: concurrent.futures.Future) -> EStopStatus:
         try:
             future.result(timeout=_LOOP_CALL_TIMEOUT_S)
         except concurrent.futures.TimeoutError:
-            raise RuntimeError(
+            raise LoopNotRespondingError(
                 f"the control loop did not take the e-stop request within {_LOOP_CALL_TIMEOUT_S:g} s"
             ) from None
         return self.estop_status()
@@ -799,25 +835,20 @@ class Runtime:
                 future.set_result(None)
 
     def _enter_safe_state(self, sim: SimulatedPlant, loop: ClosedLoop) -> None:
-        """Hold ``loop`` (no ticks, goal stopped) and write the safe state (sim lock held): every
-        chamber at 0 kPa on a pneumatic plant, else q_des = the latest measured q."""
-        info = sim.info
+        """Hold ``loop`` (no ticks, goal stopped) and put the plant in its safe state at once (sim
+        lock held), whatever engaged it: the plant's :meth:`~plant.interface.Plant.write_safe_state`,
+        past every rate limiter (every chamber at 0 kPa on a pneumatic plant, else q_des held at
+        the latest measured q), so that the first command after engagement is the safe state."""
         with self._pub_lock:
-            m = self._latest
-        if info.input_kind == InputKind.PRESSURE:
-            target = np.zeros(info.n_inputs)
-        else:
-            target = np.asarray(m.q_rad, dtype=float)
-            if target.shape != (info.n_inputs,) or not np.all(np.isfinite(target)):
-                target = np.asarray(sim.u, dtype=float)  # a diverged measurement: hold the command
-        self._estop_u = np.clip(target, info.u_min, info.u_max)
-        loop.engage_estop(float(m.t_s))
+            t_s = float(self._latest.t_s)
+        loop.engage_estop(t_s)
+        self._estop_u = np.asarray(sim.u, dtype=float)  # engaged; the safe state replaces it at once
         self._write_safe_command(sim, now=True)
 
     def _write_safe_command(self, sim: SimulatedPlant, *, now: bool = False) -> None:
-        """Write the e-stop's safe command (sim lock held): every iteration on the simulator, at
-        most once per command period on a real robot (each write is a message over the bridge),
-        at once when ``now``."""
+        """Write the plant's safe state (``write_safe_state``, sim lock held) while the e-stop is
+        engaged: every iteration on the simulator, at most once per command period on a real robot
+        (each write is a message over the bridge), at once when ``now``."""
         if self._estop_u is None:
             return
         period_s = float(getattr(sim, "write_period_s", 0.0))
@@ -825,7 +856,8 @@ class Runtime:
         if not now and wall_s - self._estop_written_s < period_s:
             return
         self._estop_written_s = wall_s
-        status = sim.write(Command(self._estop_u))
+        status = sim.write_safe_state()
+        self._estop_u = np.asarray(status.applied, dtype=float).copy()
         with self._pub_lock:
             self._u = np.asarray(status.applied, dtype=float).copy()
             self._write_faults = status.faults
@@ -864,19 +896,19 @@ class Runtime:
         """:meth:`set_payload` in pounds (the thesis's payloads: 0 to 3 lb); returns kg.
 
         Raises:
-            ValueError: negative, NaN/inf or above the plant's maximum, in lb and kg.
+            ValueError: not a number (a bool or a string), negative, NaN/inf or above the
+                plant's maximum (beyond :data:`plant.model.PAYLOAD_TOLERANCE_KG`), in lb and kg.
         """
-        try:
-            value = float(lb)
-        except (TypeError, ValueError):
-            raise ValueError(f"payload lb must be a number, got {lb!r}") from None
+        if isinstance(lb, bool) or not isinstance(lb, (int, float, np.integer, np.floating)):
+            raise ValueError(f"payload lb must be a number, got {lb!r}")
+        value = float(lb)
         if not math.isfinite(value) or value < 0.0:
             raise ValueError(f"payload lb must be a finite number >= 0, got {value}")
         max_kg = self.info.max_payload_kg
-        if value * LB_KG > max_kg + 1e-9:
+        if value * LB_KG > max_kg + PAYLOAD_TOLERANCE_KG:
             raise ValueError(
-                f"payload {value:g} lb ({value * LB_KG:.3f} kg) exceeds {self.plant}'s maximum of "
-                f"{max_kg / LB_KG:.2f} lb ({max_kg:.3f} kg)"
+                f"payload {value:.6g} lb ({value * LB_KG:.6g} kg) exceeds {self.plant}'s maximum of "
+                f"{payload_limit_text(max_kg, first='lb')}"
             )
         return self.set_payload(value * LB_KG)
 
@@ -1136,7 +1168,8 @@ class Runtime:
             return future.result(timeout=_LOOP_CALL_TIMEOUT_S)
         except concurrent.futures.TimeoutError:
             future.cancel()
-            raise RuntimeError(f"the control loop did not take the request within {_LOOP_CALL_TIMEOUT_S:g} s") from None
+            raise LoopNotRespondingError(
+                f"the control loop did not take the request within {_LOOP_CALL_TIMEOUT_S:g} s") from None
 
     def switch_plant(self, name: str) -> PlantInfo:
         """Replace the running plant by a freshly built one; returns its info.
@@ -1302,55 +1335,96 @@ class Runtime:
     def _run(self) -> None:
         self._rate_samples.clear()
         while not self._stop_event.is_set():
-            now_s = time.perf_counter()
-            job: tuple[SimulatedPlant, ClosedLoop, Measurement, float, np.ndarray, float] | None = None
+            try:
+                idle_s = self._iterate()
+            except Exception as err:  # noqa: BLE001 - the loop never dies of its own exceptions
+                self._on_loop_fault(err)
+                idle_s = self._tick_s
+            self._stop_event.wait(idle_s)
+
+    def _iterate(self) -> float:
+        """One iteration of the loop thread: e-stop requests, physics up to the wall clock, a
+        control tick when one is due; returns how long to idle before the next."""
+        now_s = time.perf_counter()
+        job: tuple[SimulatedPlant, ClosedLoop, Measurement, float, np.ndarray, float] | None = None
+        with self._sim_lock:
+            sim, loop = self._sim, self._loop
+            dt_s = sim.dt_s
+            if self._estop_requests:
+                self._apply_estop_requests(sim, loop)
+            loop.apply_requests(sim.t_s, sim.u)
+            if self._estop_engaged:
+                self._write_safe_command(sim)  # every iteration: nothing else writes meanwhile
+            if self._paused:
+                self._reanchor()  # sim time stands still: the wall time passing is not owed
+                due, to_tick = 0, None
+            else:
+                due = self._due_steps(now_s, dt_s)
+                to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
+            tick_now = to_tick is not None and to_tick <= due
+            if self._keepalive is not None and not tick_now and not self._estop_engaged:
+                self._keepalive()  # hardware in open loop or paused: re-send the held command each period
+            n = min(due, max(to_tick, 0)) if to_tick is not None else due
+            self._step_physics(sim, n)
+            if n > 0:
+                events = loop.take_goal_events(sim.t_s)
+                if events:
+                    self._carry_out_goal_events(sim, events)
+            if n > 0 or tick_now:
+                m = sim.read()
+                self._publish(m, loop)
+                if to_tick is None and self._feed is not None and self._feed.due(m.t_s):
+                    # no control ticks (open loop, e-stop, paused mode switch): record at the control rate
+                    self._feed.row(loop, m, m.t_s, sim.u, None, None, self._payload_kg, self._estop_engaged,
+                                   self._estop_reason)
+                if tick_now:  # due when its physics step was (to_tick - n < 0: already overdue)
+                    due_wall_s = self._anchor_wall_s + (self._steps_since_anchor + to_tick - n) * dt_s
+                    job = (sim, loop, m, loop.tick_time_s, sim.u, due_wall_s)
+        if job is not None:
+            self._control_tick(*job)
+        self._update_rate(now_s)
+
+        # Wake on the physics grid, when the step tick_s after the one just taken comes due: a
+        # control tick then starts as its step comes due, not up to tick_s later (unaligned
+        # wake-ups added 0..tick_s, 0.5 ms on average, to every tick's latency). The anchor is
+        # read without the lock (only a reset moves it; a stale read costs one early wake-up).
+        wake_s = self._anchor_wall_s + (self._steps_since_anchor + self._wake_steps(dt_s)) * dt_s
+        slack_s = min(wake_s + _WAKE_MARGIN_S - time.perf_counter(), 2.0 * self._tick_s)
+        # Late (slack < 0): no burst of back-to-back iterations. Always idle a little, even
+        # when late: Python's locks are not fair, and a loop that re-took the simulator lock
+        # at once would starve callers.
+        return max(slack_s, _MIN_IDLE_S)
+
+    def _on_loop_fault(self, err: Exception) -> None:
+        """An unexpected exception in the loop thread: put the plant in its safe state and latch
+        it as an emergency stop whose reason names the fault (the API and the pages show it;
+        clearing it is the operator's call, as for any e-stop). Never raises. The log gets the
+        first fault's traceback and then one line per ``_FAULT_LOG_PERIOD_S``: a fault that
+        recurs every iteration must not flood it."""
+        text = f"{type(err).__name__}: {err}"
+        now_s = time.monotonic()
+        with self._pub_lock:
+            self._loop_faults += 1
+            self._loop_fault = text
+            count = self._loop_faults
+        if now_s - self._fault_logged_s >= _FAULT_LOG_PERIOD_S:
+            self._fault_logged_s = now_s
+            logger.error("control loop fault #%d on %s: %s; safe state written, latched as an e-stop",
+                         count, self._info.name, text, exc_info=count == 1)
+        try:
             with self._sim_lock:
                 sim, loop = self._sim, self._loop
-                dt_s = sim.dt_s
-                if self._estop_requests:
-                    self._apply_estop_requests(sim, loop)
-                loop.apply_requests(sim.t_s, sim.u)
-                if self._estop_engaged:
-                    self._write_safe_command(sim)  # every iteration: nothing else writes meanwhile
-                if self._paused:
-                    self._reanchor()  # sim time stands still: the wall time passing is not owed
-                    due, to_tick = 0, None
+                if not self._estop_engaged:
+                    with self._pub_lock:
+                        self._estop_engaged = True
+                        self._estop_since_t_s = float(self._latest.t_s)
+                        self._estop_reason = f"control loop fault: {text}"[:200]
+                    self._enter_safe_state(sim, loop)
                 else:
-                    due = self._due_steps(now_s, dt_s)
-                    to_tick = loop.steps_to_tick(self._step_index(sim), dt_s)
-                tick_now = to_tick is not None and to_tick <= due
-                if self._keepalive is not None and not tick_now and not self._estop_engaged:
-                    self._keepalive()  # hardware in open loop or paused: re-send the held command each period
-                n = min(due, max(to_tick, 0)) if to_tick is not None else due
-                self._step_physics(sim, n)
-                if n > 0:
-                    events = loop.take_goal_events(sim.t_s)
-                    if events:
-                        self._carry_out_goal_events(sim, events)
-                if n > 0 or tick_now:
-                    m = sim.read()
-                    self._publish(m, loop)
-                    if to_tick is None and self._feed is not None and self._feed.due(m.t_s):
-                        # no control ticks (open loop, e-stop, paused mode switch): record at the control rate
-                        self._feed.row(loop, m, m.t_s, sim.u, None, None, self._payload_kg, self._estop_engaged,
-                                       self._estop_reason)
-                    if tick_now:  # due when its physics step was (to_tick - n < 0: already overdue)
-                        due_wall_s = self._anchor_wall_s + (self._steps_since_anchor + to_tick - n) * dt_s
-                        job = (sim, loop, m, loop.tick_time_s, sim.u, due_wall_s)
-            if job is not None:
-                self._control_tick(*job)
-            self._update_rate(now_s)
-
-            # Wake on the physics grid, when the step tick_s after the one just taken comes due: a
-            # control tick then starts as its step comes due, not up to tick_s later (unaligned
-            # wake-ups added 0..tick_s, 0.5 ms on average, to every tick's latency). The anchor is
-            # read without the lock (only a reset moves it; a stale read costs one early wake-up).
-            wake_s = self._anchor_wall_s + (self._steps_since_anchor + self._wake_steps(dt_s)) * dt_s
-            slack_s = min(wake_s + _WAKE_MARGIN_S - time.perf_counter(), 2.0 * self._tick_s)
-            # Late (slack < 0): no burst of back-to-back iterations. Always idle a little, even
-            # when late: Python's locks are not fair, and a loop that re-took the simulator lock
-            # at once would starve callers.
-            self._stop_event.wait(max(slack_s, _MIN_IDLE_S))
+                    self._write_safe_command(sim, now=True)
+        except Exception:  # noqa: BLE001 - tried again at the next fault; the robot's heartbeat is the last resort
+            if now_s == self._fault_logged_s:
+                logger.exception("control loop fault: the safe state could not be written")
 
     def _wake_steps(self, dt_s: float) -> int:
         """Physics steps between two wake-ups of the loop thread (tick_s in steps, at least one)."""
@@ -1383,6 +1457,10 @@ class Runtime:
         with self._sim_lock:
             if self._sim is not sim or self._loop is not loop:
                 return  # switched or reset during the step: the command is for a plant that is gone
+            if self._estop_requests:  # an e-stop that came during the step goes out before its command
+                self._apply_estop_requests(sim, loop)
+            if self._estop_engaged:
+                return  # the safe state is written; the step's command never reaches the plant
             # The plant went on during the step, with the command it held.
             due = self._due_steps(time.perf_counter(), sim.dt_s)
             self._step_physics(sim, due)

@@ -16,7 +16,8 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable
+import urllib.parse
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import uvicorn
 
-from console.access import check_serve_access
+from console.access import TOKEN_QUERY, AccessPolicy, check_serve_access
 from console.app import create_app
 from console.control import DEFAULT_MODE
 from console.presets import PresetStore
@@ -48,11 +49,20 @@ class PortInUseError(OSError):
 
 @dataclass(frozen=True)
 class ServeUrls:
-    """Where a running console can be reached."""
+    """Where a running console can be reached.
+
+    Attributes:
+        console_url: the operator page.
+        viser_url: the 3D view (view-only without the token).
+        docs_url: the API docs.
+        operator_url: the operator page with the operator token in its query (what a notebook
+            server prints: opening it makes the tab an operator); ``console_url`` without a token.
+    """
 
     console_url: str
     viser_url: str
     docs_url: str
+    operator_url: str = ""
 
 
 def bind_socket(host: str, port: int) -> socket.socket:
@@ -75,6 +85,9 @@ def bind_socket(host: str, port: int) -> socket.socket:
             f"cannot serve the console on {host}:{port}: {err.strerror or err}. "
             "Is another `softarm serve` running? Choose another port with --port."
         ) from err
+    # Listen at once: a bound socket that does not listen yet can be bound again by another
+    # SO_REUSEADDR server, and viser, moving up from a taken --viser-port, took the API's port so.
+    sock.listen(2048)
     sock.set_inheritable(True)
     return sock
 
@@ -99,6 +112,7 @@ def serve(
     recordings_dir: str | None = None,
     record: bool = True,
     hardware: HardwarePlant | None = None,
+    allow_hosts: Sequence[str] = (),
 ) -> None:
     """Run the console until SIGINT/SIGTERM (or ``stop_event``), then stop cleanly.
 
@@ -112,7 +126,9 @@ def serve(
         on_ready: called with the URLs once both servers accept connections.
         stop_event: set it to stop (besides the signals); for embedding.
         token: the operator token that state-changing requests (REST API) and viser
-            clients must give (:mod:`console.access`); required unless ``host`` is loopback.
+            clients must give (:mod:`console.access`); required unless ``host`` is loopback
+            (``softarm serve`` makes one unless told ``--no-token``; None here: no token).
+        allow_hosts: ``Host`` names accepted besides loopback and ``host`` (``--allow-host``).
         recordings_dir: where each run's rerun recording goes (default ``recordings/``), with the
             theta files and presets in its ``theta`` and ``presets`` folders.
         hardware: drive this real robot (:class:`plant.hardware.plant.HardwarePlant`, built with
@@ -130,8 +146,10 @@ def serve(
         ValueError: an unknown plant or controller.
     """
     token = check_serve_access(host, token)
+    policy = AccessPolicy.for_serve(host, token, allow_hosts=allow_hosts)  # before anything starts
     stop = stop_event or threading.Event()
     sock = bind_socket(host, port)
+    policy = policy.serving(sock.getsockname()[1])
     runtime: Runtime | None = None
     viewer: Viewer | None = None
     server: uvicorn.Server | None = None
@@ -160,17 +178,19 @@ def serve(
         if hardware is not None:
             hardware.connect()  # a clear HardwareError, never a half-connected robot
         runtime.start()
-        viewer = Viewer(runtime, host=host, port=viser_port, token=token, presets=presets)
+        viewer = Viewer(runtime, host=host, port=viser_port, presets=presets, policy=policy)
         viewer.start()
         if stop.is_set():  # interrupted while starting
             return
         api_port = sock.getsockname()[1]
+        console_url = _url(host, api_port, "/")
         urls = ServeUrls(
-            console_url=_url(host, api_port, "/"),
+            console_url=console_url,
             viser_url=_url(host, viewer.port),
             docs_url=_url(host, api_port, "/docs"),
+            operator_url=console_url if token is None else f"{console_url}?{TOKEN_QUERY}={urllib.parse.quote(token, safe='')}",
         )
-        app = create_app(runtime, urls.viser_url, token=token, presets=presets)
+        app = create_app(runtime, urls.viser_url, presets=presets, policy=viewer.policy)
         rerun_viewer = app.state.rerun_viewer  # stopped below, with the servers
         experiments = app.state.experiments  # running experiment processes, stopped below
         tuning = app.state.tuning  # a running tuning study, interrupted below (resumable)

@@ -83,10 +83,11 @@ from console.control import (
     GainField,
     adaptive_gain_fields,
 )
-from console.access import VIEW_ONLY_MESSAGE, ClientTokens
+from console.access import VIEW_ONLY_MESSAGE, AccessPolicy, ClientTokens
 from console.goal import LiveGoal, append_pose, build_sine, build_steps, demo_scripts, parse_goal_text
 from console.presets import PresetStore, load_preset, reset_gains, save_preset
 from console.runtime import Runtime, Snapshot, ThetaHistory
+from console.viser_guard import ViserGuard
 
 __all__ = ["Viewer", "load_urdf", "PAYLOAD_BUTTONS_LB"]
 
@@ -387,9 +388,13 @@ class Viewer:
             :attr:`port`). 0 picks any free port.
         scene_rate_hz: most 3D updates per second (<= 30).
         gui_rate_hz: plot, status and slider refreshes per second.
-        token: the operator token (:mod:`console.access`): each client enters it in a field
-            of its own; until then its GUI is view-only (:meth:`_guard`). None: no token.
+        token: the operator token (:mod:`console.access`) when no ``policy`` is given: each
+            client enters it in a field of its own; until then its GUI is view-only
+            (:meth:`_guard`). None: no token.
         presets: where the "Presets" folder saves and loads (default ``recordings/presets``).
+        policy: the console's access policy (``softarm serve``'s, with the REST API's port);
+            viser's own port is added once it listens. Default: loopback names only and
+            ``token``. Every handshake and client message passes it (:mod:`console.viser_guard`).
     """
 
     def __init__(
@@ -402,9 +407,12 @@ class Viewer:
         gui_rate_hz: float = 10.0,
         token: str | None = None,
         presets: PresetStore | None = None,
+        policy: AccessPolicy | None = None,
     ) -> None:
         self._runtime = runtime
-        self._access = ClientTokens(token)  # which clients entered the operator token (all, without one)
+        self._policy = policy if policy is not None else AccessPolicy.for_serve(host, token)
+        self._access = ClientTokens(self._policy.token)  # which clients may change the plant (all, without a token)
+        self._screen: ViserGuard | None = None
         self._presets = presets if presets is not None else PresetStore()
         self._preset_dropdown: viser.GuiDropdownHandle[str] | None = None
         self._last_presets_s = 0.0
@@ -439,13 +447,14 @@ class Viewer:
         server = viser.ViserServer(
             host=self._host, port=self._requested_port, label="softarm", verbose=False
         )
+        self._policy = self._policy.serving(server.get_port())
+        self._screen = ViserGuard(server, self._policy, self._access)  # before any input exists
         self._server = server
         server.scene.set_up_direction("+z")
         self._build_static_gui(server)
         self._build_presets(server)
         if self._access.required:
             server.on_client_connect(self._add_token_input)
-            server.on_client_disconnect(lambda client: self._access.forget(client.client_id))
         self._build_plant_view(self._runtime.snapshot())
         self._stop_event.clear()
         self._thread = threading.Thread(target=self._run, name="softarm-viewer", daemon=True)
@@ -462,6 +471,8 @@ class Viewer:
         if server is not None:
             server.stop()
             logger.info("viser stopped")
+        if self._screen is not None:
+            self._screen.close()
 
     @property
     def port(self) -> int:
@@ -474,6 +485,11 @@ class Viewer:
     def url(self) -> str:
         """``http://host:port`` of the viser page."""
         return f"http://{self._host}:{self.port}"
+
+    @property
+    def policy(self) -> AccessPolicy:
+        """The access policy both servers share (with viser's port once started)."""
+        return self._policy
 
     # ------------------------------------------------------------------ GUI
 
@@ -556,12 +572,14 @@ class Viewer:
             if self._guard(event):
                 self._runtime.resume()
 
+        # Engaged the moment the press arrives, on viser's event loop (console.viser_guard), by
+        # every client: stopping is never locked (console.access.OPEN_WRITES); clearing needs the token.
+        assert self._screen is not None
+        self._screen.open_input(estop)
+        self._screen.on_press(estop, lambda: self._runtime.request_estop("viser"))
+
         @estop.on_click
-        def _(event: viser.GuiEvent) -> None:
-            try:
-                self._runtime.engage_estop("viser")
-            except RuntimeError as err:
-                self._notify(event, "E-stop not taken", str(err))
+        def _(_event: viser.GuiEvent) -> None:
             clear.disabled = False
 
         @clear.on_click
@@ -1178,7 +1196,12 @@ class Viewer:
         neither what it types nor whether it may change things)."""
         text = client.gui.add_text("Operator token", "", order=-3,
                                    hint="the token softarm serve was started with; without it this tab is view-only")
-        status = client.gui.add_markdown(f"**view-only** · {VIEW_ONLY_MESSAGE}", order=-2.5)
+        if self._screen is not None:
+            self._screen.open_input(text)  # the one input a view-only tab may use
+        operator = self._access.allowed(client.client_id)  # its handshake carried the token
+        status = client.gui.add_markdown(
+            "**operator** · this tab may change the plant" if operator else f"**view-only** · {VIEW_ONLY_MESSAGE}",
+            order=-2.5)
 
         @text.on_update
         def _(event: viser.GuiEvent) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import queue
 import re
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.parse
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +77,47 @@ def assert_refused(response, *words: str) -> str:
     return detail
 
 
+_SERVED: dict[int, ServeProcess] = {}  # the running `softarm serve` subprocesses, by their API port
+
+
+_ITS_OWN = "its own"
+
+
+def call_json(method: str, url: str, body: dict | None = None, *, token: str | None = _ITS_OWN,
+              timeout_s: float = 10.0) -> tuple[int, dict]:
+    """One JSON request to a console, with the operator token of the :func:`run_serve` process
+    on that port (the one it printed), or ``token`` (None: none); ``(status, body)``, errors included."""
+    import json
+    import urllib.error
+    import urllib.request
+
+    headers = {"content-type": "application/json"}
+    if token is _ITS_OWN:
+        served = _SERVED.get(urllib.parse.urlsplit(url).port or 0)
+        token = served.token if served is not None else None
+    if token is not None:
+        headers["X-Softarm-Token"] = token
+    request = urllib.request.Request(url, method=method, headers=headers,
+                                     data=None if body is None else json.dumps(body).encode())
+    try:
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
+            return response.status, json.load(response)
+    except urllib.error.HTTPError as err:
+        return err.code, json.load(err)
+
+
+def send_json(method: str, url: str, body: dict | None = None, *, timeout_s: float = 10.0) -> dict:
+    """:func:`call_json` that must succeed: its body (the test fails with the answer otherwise)."""
+    status, answer = call_json(method, url, body, timeout_s=timeout_s)
+    assert 200 <= status < 300, f"{method} {url}: {status} {answer}"
+    return answer
+
+
+def get_json(url: str) -> dict:
+    """GET ``url`` (with the operator token); its JSON body."""
+    return send_json("GET", url)
+
+
 def port_is_free(port: int) -> bool:
     """Nothing listens on 127.0.0.1:port and a new server could bind it.
 
@@ -101,12 +144,24 @@ class ServeProcess:
     proc: subprocess.Popen
     api_port: int
     viser_port: int
+    given_token: str | None = None  # --token; None: the one softarm serve made (or --no-token)
+    no_token: bool = False
     lines: list[str] = field(default_factory=list)
     _queue: queue.Queue = field(default_factory=queue.Queue)
 
     @property
     def base_url(self) -> str:
         return f"http://127.0.0.1:{self.api_port}"
+
+    @functools.cached_property
+    def token(self) -> str | None:
+        """The operator token: the one given, else the one the printed operator page's URL carries."""
+        if self.no_token:
+            return None
+        if self.given_token is not None:
+            return self.given_token
+        url = self.wait_for_line(r"operator page:\s+(\S+)").group(1)
+        return (urllib.parse.parse_qs(urllib.parse.urlsplit(url).query).get("token") or [None])[0]
 
     def output(self) -> str:
         self._drain()
@@ -168,21 +223,29 @@ def _scratch_recordings_dir() -> str:
 @contextlib.contextmanager
 def run_serve(*extra_args: str, api_port: int | None = None, viser_port: int | None = None
               ) -> Iterator[ServeProcess]:
-    """Start ``python -m console.cli serve`` on free ports; kill it if the test did not stop it."""
+    """Start ``python -m console.cli serve`` on free ports (with the token it makes itself, as
+    an operator starts it, unless ``extra_args`` say ``--token`` or ``--no-token``); kill it if
+    the test did not stop it."""
     api_port = api_port or free_port()
     viser_port = viser_port or free_port()
+    while viser_port == api_port:
+        viser_port = free_port()
+    given = extra_args[list(extra_args).index("--token") + 1] if "--token" in extra_args else None
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("SOFTARM_TOKEN", None)  # the token is the one given here
     # `softarm serve` records every run: into a scratch folder, not the checkout's recordings/
     env.setdefault("SOFTARM_RECORDINGS_DIR", _scratch_recordings_dir())
     cmd = [sys.executable, "-m", "console.cli", "serve", "--port", str(api_port),
            "--viser-port", str(viser_port), *extra_args]
     proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    served = ServeProcess(proc, api_port, viser_port)
+    served = ServeProcess(proc, api_port, viser_port, given, "--no-token" in extra_args)
     threading.Thread(target=_pump, args=(proc.stdout, served._queue), daemon=True).start()
+    _SERVED[api_port] = served
     try:
         yield served
     finally:
+        _SERVED.pop(api_port, None)
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)

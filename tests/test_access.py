@@ -88,11 +88,11 @@ def _serve(*args: str, env_token: str | None = None) -> subprocess.CompletedProc
 
 
 @pytest.mark.parametrize("host", ["0.0.0.0", "192.168.1.20", "::", "lab-pc.local"])
-def test_serve_on_the_network_without_a_token_refuses_to_start(host: str) -> None:
+def test_serve_on_the_network_with_no_token_refuses_to_start(host: str) -> None:
     viser_port = free_port()
-    result = _serve("--host", host, "--viser-port", str(viser_port))
+    result = _serve("--host", host, "--no-token", "--viser-port", str(viser_port))
     assert result.returncode == 2, result.stderr
-    assert "--token" in result.stderr and "SOFTARM_TOKEN" in result.stderr
+    assert "--no-token" in result.stderr and "loopback" in result.stderr
     assert host in result.stderr
     assert "Traceback" not in result.stderr
     assert port_is_free(viser_port)  # nothing was started

@@ -20,8 +20,8 @@ KL_TOPICS = {"/king_louie/left_arm/pressures", "/vive/tracker_torso", "/vive/tra
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     path = tmp_path_factory.mktemp("bench") / "bridge.json"
-    doc = run_bridge_bench(BridgeBenchConfig(duration_s=2.0, warm_up_s=1.0, hold_s=0.5, probe_writes=20),
-                           json_path=path)
+    doc = run_bridge_bench(BridgeBenchConfig(duration_s=2.0, warm_up_s=1.0, hold_s=0.5, probe_writes=20,
+                                             estop_tries=3), json_path=path)
     return doc, path
 
 
@@ -52,6 +52,22 @@ def test_the_commands_and_the_sensors_went_through_the_bridge(bench) -> None:
     assert lat["writes"] == 20 and 0.0 < lat["p50_ms"] <= lat["p95_ms"] <= lat["max_ms"] < 2000.0
 
 
+def test_the_estop_phase_times_each_request_to_the_robots_receipt_of_zeros(bench) -> None:
+    doc, path = bench
+    e = doc["bridge"]["estop"]
+    assert json.loads(path.read_text())["bridge"]["estop"] == e
+    assert e["tries"] == 3 and e["safe_state"] == "vent" and e["command_period_ms"] == pytest.approx(1e3 / 300)
+    assert len(e["latencies_ms"]) == 3 and 0.0 < min(e["latencies_ms"])
+    assert e["median_ms"] <= e["worst_ms"] == max(e["latencies_ms"]) < 2000.0
+    # each try: the first command sent after the request was the vent, or the one tick under way, then it
+    assert e["first_messages_safe"] + e["ticks_under_way_first"] == e["tries"]
+    assert e["every_first_message_safe"] == (e["first_messages_safe"] == e["tries"])
+    assert e["every_hold_safe"]  # nothing but 0 kPa once it had come, until released
+    line = next(x for x in format_bridge_bench(doc).splitlines() if x.startswith("e-stop"))
+    assert f"median {e['median_ms']:.2f} ms, worst {e['worst_ms']:.2f} ms" in line
+    assert f"{e['first_messages_safe']}/3" in line
+
+
 def test_the_table_puts_the_phases_side_by_side(bench) -> None:
     text = format_bridge_bench(bench[0])
     header = text.splitlines()[1]
@@ -62,6 +78,8 @@ def test_the_table_puts_the_phases_side_by_side(bench) -> None:
 
 
 def test_bad_options_are_refused_before_anything_runs(capsys) -> None:
+    with pytest.raises(ValueError, match="estop_tries"):
+        BridgeBenchConfig(estop_tries=0)
     assert main(["bench", "--bridge", "--controller", "pid-magic"]) == 2
     assert "pid-magic" in capsys.readouterr().err
     assert main(["bench", "--bridge", "--duration", "-1"]) == 2

@@ -14,15 +14,14 @@ test-artifacts/console-mpc.png.
 
 from __future__ import annotations
 
-import json
 import math
 import time
-import urllib.request
+import urllib.parse
 from pathlib import Path
 
 import pytest
 
-from conftest import port_is_free, wait_until
+from conftest import get_json, port_is_free, send_json, wait_until
 
 pytestmark = pytest.mark.browser
 
@@ -38,19 +37,6 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
-
-
-def get_json(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=10) as response:
-        return json.load(response)
-
-
-def put_json(url: str, body: dict) -> dict:
-    request = urllib.request.Request(
-        url, data=json.dumps(body).encode(), method="PUT", headers={"content-type": "application/json"}
-    )
-    with urllib.request.urlopen(request, timeout=10) as response:
-        return json.load(response)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +100,7 @@ def test_operator_moves_a_joint_from_the_browser(chromium, start_serve, artifact
     with start_serve("--plant", "king-louie", "--controller", "open-loop") as served:
         console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
         viser_url = served.wait_for_line(r"3D view:\s+(\S+)").group(1)
-        assert console_url == f"http://127.0.0.1:{served.api_port}/"
+        assert console_url == f"http://127.0.0.1:{served.api_port}/?token={served.token}"  # as a notebook prints it
         assert viser_url == f"http://127.0.0.1:{served.viser_port}"
         api = served.base_url
         q0_deg = math.degrees(get_json(f"{api}/api/state")["q_rad"][0])
@@ -123,8 +109,12 @@ def test_operator_moves_a_joint_from_the_browser(chromium, start_serve, artifact
         try:
             page.goto(console_url)
             page.wait_for_function("document.getElementById('viser').src.startsWith('http')")
-            assert page.locator("#viser").get_attribute("src").rstrip("/") == viser_url
-            assert page.locator("#viser-link").get_attribute("href").rstrip("/") == viser_url
+            assert page.url == f"http://127.0.0.1:{served.api_port}/"  # the token left the address bar
+            # the embedded view opens its WebSocket with the token: the tab is an operator's
+            passed = f"{viser_url}/?websocket=" + urllib.parse.quote(f"ws://127.0.0.1:{served.viser_port}/?token=",
+                                                                    safe="")
+            assert page.locator("#viser").get_attribute("src").startswith(passed)
+            assert page.locator("#viser-link").get_attribute("href").startswith(passed)
 
             # The operator page shows the run status it polls from the API.
             page.locator("#plant", has_text="king-louie").wait_for(timeout=30_000)
@@ -152,7 +142,7 @@ def test_operator_moves_a_joint_from_the_browser(chromium, start_serve, artifact
             assert shot.stat().st_size > 10_000
 
             # A command from the API moves the slider back: GUI and API agree.
-            put_json(f"{api}/api/command", {"u": [35.0] * 8})
+            send_json("PUT", f"{api}/api/command", {"u": [35.0] * 8})
             wait_until(
                 lambda: float(thumb.get_attribute("aria-valuenow")) == pytest.approx(35.0),
                 "the slider to follow the API command",

@@ -7,24 +7,14 @@ the gains to the defaults. Screenshot: test-artifacts/presets.png.
 
 from __future__ import annotations
 
-import json
-import urllib.request
 from pathlib import Path
 
 import pytest
 
-from conftest import wait_until
+from conftest import send_json, wait_until
 from test_browser import chromium, choose, get_json, open_console  # noqa: F401 (chromium: a fixture)
 
 pytestmark = pytest.mark.browser
-
-
-def patch_json(url: str, body: dict) -> dict:
-    request = urllib.request.Request(
-        url, data=json.dumps(body).encode(), method="PATCH", headers={"content-type": "application/json"}
-    )
-    with urllib.request.urlopen(request, timeout=10) as response:
-        return json.load(response)
 
 
 def test_operator_saves_and_loads_a_preset_from_the_browser(chromium, start_serve, artifacts_dir: Path) -> None:  # noqa: F811
@@ -32,7 +22,7 @@ def test_operator_saves_and_loads_a_preset_from_the_browser(chromium, start_serv
         api = served.base_url
         page, frame = open_console(chromium, served)
         try:
-            tuned = patch_json(f"{api}/api/gains", {"alpha": [12.0, 14.0, 16.0, 18.0], "gamma": 0})
+            tuned = send_json("PATCH", f"{api}/api/gains", {"alpha": [12.0, 14.0, 16.0, 18.0], "gamma": 0})
             frame.get_by_text("Presets", exact=True).click(timeout=60_000)  # unfold the folder
             # a viser text input carries an id of its own, not its label's: find it in the label's row
             label = frame.locator("label").get_by_text("Preset name", exact=True).first
@@ -46,7 +36,7 @@ def test_operator_saves_and_loads_a_preset_from_the_browser(chromium, start_serv
             )
             assert saved[0]["plant"] == "king-louie" and saved[0]["controller"] == "ct-mpc"
 
-            patch_json(f"{api}/api/gains", {"alpha": [5.0, 5.0, 5.0, 5.0]})
+            send_json("PATCH", f"{api}/api/gains", {"alpha": [5.0, 5.0, 5.0, 5.0]})
             choose(frame, "Saved presets", "tuned-demo")
             frame.get_by_role("button", name="Load preset").click()
             gains = wait_until(

@@ -4,23 +4,18 @@ and test-artifacts/rerun-viewer.png (rerun's viewer with the recording)."""
 
 from __future__ import annotations
 
-import json
-import urllib.request
 from pathlib import Path
 
 import pytest
 
-from conftest import port_is_free, wait_until
+from conftest import port_is_free, send_json, wait_until
 from test_browser import chromium  # noqa: F401 - the shared Chromium fixture
 
 pytestmark = pytest.mark.browser
 
 
 def call(url: str, method: str = "GET", body: dict | None = None) -> dict:
-    request = urllib.request.Request(url, method=method, data=None if body is None else json.dumps(body).encode(),
-                                     headers={"content-type": "application/json"})
-    with urllib.request.urlopen(request, timeout=10) as response:
-        return json.load(response)
+    return send_json(method, url, body)
 
 
 def test_operator_opens_a_recording_in_rerun_and_deletes_one(chromium, start_serve, artifacts_dir: Path,  # noqa: F811

@@ -2,27 +2,22 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import socket
 import subprocess
 import sys
 import urllib.request
 
-from conftest import REPO_ROOT, free_port, port_is_free
+from conftest import REPO_ROOT, free_port, get_json, port_is_free
 from console.cli import build_parser
-
-
-def get_json(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=10) as response:
-        return json.load(response)
 
 
 def test_serve_prints_its_urls_and_stops_on_ctrl_c(start_serve) -> None:
     with start_serve("--plant", "grub") as served:
         console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
         viser_url = served.wait_for_line(r"3D view:\s+(\S+)").group(1)
-        assert console_url == f"http://127.0.0.1:{served.api_port}/"
+        assert console_url == f"http://127.0.0.1:{served.api_port}/?token={served.token}"  # a new token each start
+        assert len(served.token) >= 32
         assert viser_url == f"http://127.0.0.1:{served.viser_port}"
         health = get_json(f"{served.base_url}/api/health")
         assert health["status"] == "ok"

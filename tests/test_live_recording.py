@@ -5,12 +5,10 @@ a `softarm serve` killed with SIGKILL leaves a readable file with all but its la
 
 from __future__ import annotations
 
-import json
 import re
 import signal
 import threading
 import time
-import urllib.request
 import warnings
 from pathlib import Path
 
@@ -18,7 +16,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from conftest import port_is_free, wait_until
+from conftest import get_json, port_is_free, send_json, wait_until
 from console.goal import build_steps
 from console.recorder import RunRecorder, RunSpec, recording_file_name
 from console.recording import RecordingError, complete_prefix_bytes, read_series, recording_metrics, recording_summary
@@ -331,14 +329,8 @@ def test_a_recording_that_cannot_be_written_stops_but_the_loop_goes_on(tmp_path:
 # -- SIGKILL ---------------------------------------------------------------------
 
 
-def get_json(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=10) as response:
-        return json.load(response)
-
-
 def call_post(url: str) -> dict:
-    with urllib.request.urlopen(urllib.request.Request(url, method="POST"), timeout=60) as response:
-        return json.load(response)
+    return send_json("POST", url, timeout_s=60.0)
 
 
 def test_a_console_killed_with_sigkill_leaves_a_readable_recording(start_serve, tmp_path: Path) -> None:

@@ -10,17 +10,14 @@ a robot that is not there stops the console at start-up with a clear error (exit
 
 from __future__ import annotations
 
-import json
 import re
 import subprocess
 import sys
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
 
-from conftest import REPO_ROOT, free_port, wait_until
+from conftest import REPO_ROOT, call_json, free_port, get_json as get, send_json, wait_until
 from test_browser import chromium  # noqa: F401 (a fixture)
 
 from plant.hardware.config import example_path, load_hardware_config
@@ -47,26 +44,12 @@ def hardware_file(tmp_path: Path, port: int) -> Path:
     return path
 
 
-def get(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=10) as response:
-        return json.load(response)
-
-
 def post(url: str, body: dict | None = None) -> tuple[int, dict]:
-    request = urllib.request.Request(url, data=json.dumps(body or {}).encode(), method="POST",
-                                     headers={"content-type": "application/json"})
-    try:
-        with urllib.request.urlopen(request, timeout=10) as response:
-            return response.status, json.load(response)
-    except urllib.error.HTTPError as err:
-        return err.code, json.load(err)
+    return call_json("POST", url, body or {})
 
 
 def put(url: str, body: dict) -> dict:
-    request = urllib.request.Request(url, data=json.dumps(body).encode(), method="PUT",
-                                     headers={"content-type": "application/json"})
-    with urllib.request.urlopen(request, timeout=10) as response:
-        return json.load(response)
+    return send_json("PUT", url, body)
 
 
 def wait_for_state(page, text: str, timeout_ms: float) -> None:
@@ -98,11 +81,8 @@ def test_the_console_drives_the_emulated_grub_and_its_watchdog_vents_on_a_droppe
         assert status["plant"] == "grub" and not status["fault"]
         assert set(status["topics"]) >= {"/grub/imu", "/grub/pressures"}
         assert get(f"{api}/api/health")["plant"] == "grub"
-        refused = urllib.request.Request(f"{api}/api/plant", data=b'{"name": "baxter"}', method="PUT",
-                                         headers={"content-type": "application/json"})
-        with pytest.raises(urllib.error.HTTPError) as info:
-            urllib.request.urlopen(refused, timeout=10)
-        assert info.value.code == 422 and "real grub" in json.load(info.value)["detail"]
+        code, answer = call_json("PUT", f"{api}/api/plant", {"name": "baxter"})
+        assert code == 422 and "real grub" in answer["detail"]
         code, answer = post(f"{api}/api/run/pause")
         assert code == 422 and "cannot be paused" in answer["detail"]
 

@@ -9,10 +9,20 @@ const POLL_MS = 500;
 
 const $ = (id) => document.getElementById(id);
 
-// Operator token (softarm serve --token): typed into the header's field, kept in this tab's
-// sessionStorage (gone when the tab closes) and sent with every request as X-Softarm-Token.
-// Without it the page still shows everything; changes are answered 401 ("needs the operator token").
+// Operator token (softarm serve prints the page's URL with ?token=...): taken from the URL at load
+// (and then removed from the address bar, so it is neither bookmarked nor shown), or typed into the
+// header's field; kept in this tab's sessionStorage (gone when the tab closes), sent with every request
+// as X-Softarm-Token and passed to the embedded 3D view. Without it the page shows everything on
+// loopback; changes are answered 401 ("needs the operator token").
 const TOKEN_KEY = "softarm-operator-token";
+const pageParams = new URLSearchParams(window.location.search);
+if (pageParams.has("token")) {
+  const given = (pageParams.get("token") || "").trim();
+  if (given) window.sessionStorage.setItem(TOKEN_KEY, given);
+  pageParams.delete("token");
+  const rest = pageParams.toString();
+  window.history.replaceState(null, "", window.location.pathname + (rest ? `?${rest}` : "") + window.location.hash);
+}
 const plainFetch = window.fetch.bind(window);
 window.fetch = (input, init = {}) => {
   const token = window.sessionStorage.getItem(TOKEN_KEY);
@@ -28,6 +38,7 @@ if (tokenInput) {
     const token = tokenInput.value.trim();
     if (token) window.sessionStorage.setItem(TOKEN_KEY, token);
     else window.sessionStorage.removeItem(TOKEN_KEY);
+    viserSrc = null; // the 3D view reconnects with the new token at the next poll
   });
 }
 
@@ -48,10 +59,18 @@ async function getJson(path) {
 }
 
 // The viser server runs on the same machine as this page; use the page's host
-// name so the view works from another computer too, and only take viser's port.
+// name so the view works from another computer too, and only take viser's port. With a token,
+// viser's client is told to open its WebSocket with it (?websocket=ws://.../?token=...): the
+// console's guard then makes that tab an operator from its first message.
 function viserUrlFor(reported) {
   const url = new URL(reported);
   url.hostname = window.location.hostname;
+  const token = window.sessionStorage.getItem(TOKEN_KEY);
+  if (!token) return url.toString();
+  const socket = new URL(url.toString());
+  socket.protocol = url.protocol === "https:" ? "wss:" : "ws:";
+  socket.search = `?token=${encodeURIComponent(token)}`;
+  url.search = `?websocket=${encodeURIComponent(socket.toString())}`;
   return url.toString();
 }
 

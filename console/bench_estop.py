@@ -1,0 +1,115 @@
+"""``softarm bench --estop``: does the REST e-stop act at once while the API is busy?
+
+It starts the console as ``softarm serve`` does (:class:`console.bench_load` 's server: its
+own process, free loopback ports, a token), puts ``readers`` reads in flight at all times
+(each reader loops over the API's heaviest reads: ``GET /api/recordings``,
+``GET /api/loop?histograms=true``, ``GET /openapi.json`` and ``GET /api/state``), and then,
+``tries`` times, times ``POST /api/estop`` from sending to its answer (the route answers once
+the control loop has taken the stop) and releases it again. Beside each e-stop, under the
+same load, it times ``GET /api/estop``, which runs in the server's worker pool as every
+sync route does: the ratio of the two is what the e-stop would cost if it waited behind
+the reads. Reported: median and worst of both, and whether every answer said "engaged".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+
+from console.bench_load import LoadConfig, BenchServer
+
+__all__ = ["EStopBenchConfig", "run_estop_bench", "format_estop_bench"]
+
+_READS = ("/api/recordings", "/api/loop?histograms=true", "/openapi.json", "/api/state")
+
+
+@dataclass(frozen=True)
+class EStopBenchConfig:
+    """What ``softarm bench --estop`` measures.
+
+    Attributes:
+        plant, controller: what the console runs (King Louie under CT-MPC, as ``make serve``).
+        readers: reads kept in flight at all times (60: more than the server's 40 worker threads).
+        tries: e-stops timed.
+        settle_s: how long the load runs before the first e-stop, and between two.
+    """
+
+    plant: str = "king-louie"
+    controller: str = "ct-mpc"
+    readers: int = 60
+    tries: int = 20
+    settle_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.readers < 0 or self.tries < 1 or self.settle_s < 0:
+            raise ValueError("readers >= 0, tries >= 1 and settle_s >= 0, please")
+
+
+def _spread_ms(values: list[float]) -> dict[str, float]:
+    return {"median_ms": statistics.median(values) * 1e3, "worst_ms": max(values) * 1e3, "n": len(values)}
+
+
+async def _measure(server: BenchServer, cfg: EStopBenchConfig) -> dict[str, Any]:
+    limits = httpx.Limits(max_connections=cfg.readers + 8, max_keepalive_connections=cfg.readers + 8)
+    stop = asyncio.Event()
+    reads = [0]
+
+    async with httpx.AsyncClient(base_url=server.base_url, timeout=60.0, limits=limits,
+                                 headers=server.headers) as client:
+        async def reader(i: int) -> None:
+            k = i
+            while not stop.is_set():
+                await client.get(_READS[k % len(_READS)])
+                reads[0] += 1
+                k += 1
+
+        readers = [asyncio.create_task(reader(i)) for i in range(cfg.readers)]
+        estop_s, pooled_s, engaged = [], [], 0
+        try:
+            await asyncio.sleep(cfg.settle_s)
+            for _ in range(cfg.tries):
+                t0 = time.perf_counter()
+                answer = await client.post("/api/estop", json={"reason": "bench"})
+                estop_s.append(time.perf_counter() - t0)
+                engaged += answer.status_code == 200 and answer.json().get("engaged") is True
+                t0 = time.perf_counter()
+                await client.get("/api/estop")
+                pooled_s.append(time.perf_counter() - t0)
+                await client.post("/api/estop/clear")
+                await asyncio.sleep(cfg.settle_s)
+        finally:
+            stop.set()
+            await asyncio.gather(*readers, return_exceptions=True)
+    estop, pooled = _spread_ms(estop_s), _spread_ms(pooled_s)
+    return {
+        "estop": estop, "pooled_read": pooled, "engaged_answers": engaged, "reads_completed": reads[0],
+        "ratio_median": pooled["median_ms"] / estop["median_ms"] if estop["median_ms"] > 0 else None,
+    }
+
+
+def run_estop_bench(cfg: EStopBenchConfig) -> dict[str, Any]:
+    """Start the console, measure, stop it; the results as a JSON-ready dict."""
+    with BenchServer(LoadConfig(plant=cfg.plant, controller=cfg.controller)) as server:
+        result = asyncio.run(_measure(server, cfg))
+    return {"config": {"plant": cfg.plant, "controller": cfg.controller, "readers": cfg.readers,
+                       "tries": cfg.tries}, **result}
+
+
+def format_estop_bench(doc: dict[str, Any]) -> str:
+    """The results as a short table."""
+    c = doc["config"]
+    e, p = doc["estop"], doc["pooled_read"]
+    lines = [
+        f"REST e-stop with {c['readers']} reads in flight ({c['plant']}, {c['controller']}, {c['tries']} tries)",
+        f"{'':28} {'median':>9} {'worst':>9}",
+        f"{'POST /api/estop (answered)':28} {e['median_ms']:7.1f} ms {e['worst_ms']:7.1f} ms",
+        f"{'GET /api/estop (worker pool)':28} {p['median_ms']:7.1f} ms {p['worst_ms']:7.1f} ms",
+        f"pooled / e-stop (median): {doc['ratio_median']:.1f}x; engaged answers {doc['engaged_answers']}/{c['tries']}; "
+        f"{doc['reads_completed']} reads completed meanwhile",
+    ]
+    return "\n".join(lines)
