@@ -104,6 +104,9 @@ class HealthResponse(BaseModel):
         None, description="the control loop's last unexpected exception; it put the plant in its safe state and "
         "latched the e-stop (null: none since start)")
     loop_faults: int = Field(0, description="iterations of the control loop that raised since start")
+    loop_gone: str | None = Field(
+        None, description="why the console cannot drive the plant any more (its control loop process is gone: "
+        "the robot's own heartbeat timeout puts it in its safe state); null while it runs")
 
 
 class EStopRequest(BaseModel):
@@ -115,6 +118,9 @@ class EStopResponse(BaseModel):
     engaged: bool = Field(description="whether the emergency stop holds the plant in its safe state")
     since_t_s: float | None = Field(description="sim time at which it engaged, s (null when released)")
     reason: str | None = Field(description="why it was engaged (null when released)")
+    latency_ms: float | None = Field(
+        None, description="how long the request that engaged it waited for the control loop to take it and write "
+        "the safe state, ms (null when released, or engaged by the loop itself: a fault)")
 
 
 class StateResponse(BaseModel):
@@ -511,6 +517,7 @@ def create_app(
             estop=snap.estop,
             loop_fault=snap.loop_fault,
             loop_faults=snap.loop_faults,
+            loop_gone=runtime.loop_gone,
         )
 
     @app.get("/api/state", response_model=StateResponse, tags=["status"])
@@ -719,7 +726,8 @@ def create_app(
 
 
 def _estop_response(status: EStopStatus) -> EStopResponse:
-    return EStopResponse(engaged=status.engaged, since_t_s=status.since_t_s, reason=status.reason)
+    return EStopResponse(engaged=status.engaged, since_t_s=status.since_t_s, reason=status.reason,
+                         latency_ms=None if status.latency_s is None else status.latency_s * 1e3)
 
 
 def _controller_response(runtime: Runtime) -> ControllerResponse:

@@ -16,6 +16,7 @@ arguments and a handler)::
     softarm recordings show FILE [--json]
     softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
                   [--seed N] [--max-rate HZ] [--ros-version 1|2] [--stats-every S]
+    softarm estop [--reason TEXT]         (engages the e-stop of every console you run)
     softarm tune EXPERIMENT --space SPACE.toml [--trials N] [--workers N] [--ray ADDRESS]
                   [--sampler tpe|random|grid|cmaes] [--seed N] [--out DIR] [--no-final]
 
@@ -62,25 +63,23 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 2
 
+    from console.loop.process import LoopStartError
     from console.serve import PortInUseError, ServeUrls, serve
 
-    hardware = None
-    if args.hardware:  # the real robot of a hardware file: checked before anything starts
+    if args.hardware:  # the real robot of a hardware file: its file checked before anything starts
         from plant.hardware.config import HardwareConfigError, load_hardware_config
         from plant.hardware.kinematics import SensorKinematics
-        from plant.hardware.plant import HardwareError, HardwarePlant
 
         try:
             config = load_hardware_config(args.hardware)
-            calibration = (SensorKinematics.for_plant(config.plant, config).load_calibration(args.calibration)
-                           if args.calibration else None)
-            hardware = HardwarePlant(config, calibration=calibration, connect=False)
+            if args.calibration:
+                SensorKinematics.for_plant(config.plant, config).load_calibration(args.calibration)
         except (HardwareConfigError, ValueError, OSError) as err:
             print(f"softarm serve: {err}", file=sys.stderr, flush=True)
             return 2
         args.plant = config.plant
 
-    def on_ready(urls: ServeUrls) -> None:
+    def on_ready(urls: ServeUrls, runtime) -> None:
         where = f" (the real robot of {args.hardware})" if args.hardware else ""
         print(f"softarm console: {args.plant}{where}, controller {args.controller}", flush=True)
         # a token softarm serve made is printed in the page's URL (the operator has no other way to
@@ -91,6 +90,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
               flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
         print(f"  recordings:    {'off (--no-record)' if args.no_record else args.recordings_dir + '/'}", flush=True)
+        print(f"  control loop:  process {runtime.loop_pid}, scheduling {runtime.snapshot().scheduler}", flush=True)
         if token is not None:
             how = ("open the operator page's URL above" if not given
                    else "open the operator page with ?token=<your token>, or type it in the page")
@@ -105,15 +105,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         serve(
             args.plant, controller=args.controller, host=args.host, port=args.port,
             viser_port=args.viser_port, on_ready=on_ready, token=token,
-            recordings_dir=args.recordings_dir, record=not args.no_record, hardware=hardware,
-            allow_hosts=args.allow_host,
+            recordings_dir=args.recordings_dir, record=not args.no_record, hardware_file=args.hardware,
+            calibration_file=args.calibration, allow_hosts=args.allow_host,
         )
     except PortInUseError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 1
-    except RuntimeError as err:
-        if hardware is None or not isinstance(err, HardwareError):
-            raise
+    except LoopStartError as err:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 2
     except KeyboardInterrupt:
@@ -701,11 +699,49 @@ def add_tune_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_tune)
 
 
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml's), for ``softarm --version``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("softarm")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "(not installed)"
+
+
+def _cmd_estop(args: argparse.Namespace) -> int:
+    """Engage the e-stop of every console this user runs, straight at its loop process."""
+    from console.loop.process import engage_estop_everywhere
+
+    said = engage_estop_everywhere(args.reason)
+    if not said:
+        print("softarm estop: no console of yours is running", file=sys.stderr)
+        return 1
+    for line in said:
+        print(line)
+    return 0 if all("e-stop engaged" in line for line in said) else 1
+
+
+def add_estop_parser(subparsers: argparse._SubParsersAction) -> None:
+    """``softarm estop``: the e-stop from a terminal, whatever the browser or the UI is doing."""
+    p = subparsers.add_parser(
+        "estop",
+        parents=[_common_options()],
+        help="engage the e-stop of every console you run (straight at its control loop)",
+        description="Engage the emergency stop of every `softarm serve` this user runs, over its control loop "
+        "process's local socket: it acts within one control period even while the console's web server is "
+        "busy or stopped. Clearing it needs the operator page (and its token).",
+    )
+    p.add_argument("--reason", default="softarm estop", help="shown with the e-stop (default: %(default)s)")
+    p.set_defaults(handler=_cmd_estop)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``softarm`` argument parser with all subcommands."""
     parser = argparse.ArgumentParser(
         prog="softarm", description="Lab console for pneumatic soft robot arms."
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     add_serve_parser(subparsers)
     add_experiment_parser(subparsers)
@@ -713,6 +749,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_recordings_parser(subparsers)
     add_emulate_hardware_parser(subparsers)
     add_tune_parser(subparsers)
+    add_estop_parser(subparsers)
     return parser
 
 

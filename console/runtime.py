@@ -173,11 +173,14 @@ class ThetaFile:
 
 @dataclass(frozen=True)
 class EStopStatus:
-    """The emergency stop: whether it is engaged, since when (sim time, s) and why."""
+    """The emergency stop: whether it is engaged, since when (sim time, s) and why; and
+    ``latency_s``: how long the request that engaged it waited for the loop to take it (and
+    write the safe state), wall seconds (None when released, or engaged by the loop itself)."""
 
     engaged: bool
     since_t_s: float | None
     reason: str | None
+    latency_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -228,6 +231,8 @@ class Snapshot:
         loop_fault: the loop thread's last unexpected exception ("Type: message"), or None; it
             latched the e-stop (:meth:`Runtime._on_loop_fault`).
         loop_faults: how many iterations of the loop thread raised since it started.
+        scheduler: what the loop thread got from the scheduler ("fifo 50, cpu 1", "nice -10",
+            "normal: no permission"); None when it did not ask (a library runtime).
     """
 
     plant: str
@@ -247,6 +252,7 @@ class Snapshot:
     last_goal_event: GoalEvent | None = None
     loop_fault: str | None = None
     loop_faults: int = 0
+    scheduler: str | None = None
 
 
 @dataclass(frozen=True)
@@ -414,6 +420,9 @@ class Runtime:
         record: write every run (plant and controller mode; a plant switch, a controller
             switch or a reset starts a new one) to ``recordings_dir`` while the loop runs.
             Off by default for library use; ``softarm serve`` turns it on.
+        realtime: the loop thread asks for real-time scheduling as it starts
+            (:func:`console.loop.realtime.make_realtime`: SCHED_FIFO, else a nice level,
+            pinned to a CPU of its own); ``softarm serve``'s loop process turns it on.
 
     Use as a context manager, or call :meth:`start` and :meth:`stop`.
     """
@@ -435,6 +444,7 @@ class Runtime:
         theta_dir: Path | str | None = None,
         recordings_dir: Path | str | None = None,
         record: bool = False,
+        realtime: bool = False,
     ) -> None:
         if tick_s <= 0.0 or not math.isfinite(tick_s):
             raise ValueError(f"tick_s must be a positive number of seconds, got {tick_s}")
@@ -450,6 +460,8 @@ class Runtime:
         self._feed = LoopFeed(RunRecorder(self._recordings_dir), extra_meta={"seed": seed}) if record else None
         self._model_factory = model_factory or load_model
         self._controller_factory = controller_factory or build_controller
+        self._realtime = bool(realtime)
+        self._scheduler: str | None = None  # what the loop thread got from the scheduler (realtime)
         self._tick_s = float(tick_s)
         self._max_catch_up_steps = int(max_catch_up_steps)
         self._history_capacity = max(2, int(round(history_s * history_rate_hz)))
@@ -481,7 +493,9 @@ class Runtime:
         # The emergency stop: requests (any thread, under the e-stop lock), taken by the loop
         # thread at the start of an iteration; its state is published under the pub lock.
         self._estop_lock = threading.Lock()
-        self._estop_requests: list[tuple[bool, str, concurrent.futures.Future]] = []
+        # (engage, reason, future, wall time parked)
+        self._estop_requests: list[tuple[bool, str, concurrent.futures.Future, float]] = []
+        self._estop_latency_s: float | None = None
         self._estop_engaged = False
         self._estop_since_t_s: float | None = None
         self._estop_reason: str | None = None
@@ -542,6 +556,12 @@ class Runtime:
         self.stop()
 
     # ------------------------------------------------------------------ queries
+
+    @property
+    def loop_gone(self) -> str | None:
+        """Why the plant cannot be driven any more, or None: this runtime's loop lives in this
+        process (:class:`console.loop.client.RuntimeClient` says so when its loop process is gone)."""
+        return None
 
     @property
     def plant_names(self) -> tuple[str, ...]:
@@ -607,6 +627,7 @@ class Runtime:
                 last_goal_event=self._last_goal_event,
                 loop_fault=self._loop_fault,
                 loop_faults=self._loop_faults,
+                scheduler=self._scheduler,
             )
 
     def reset_control_stats(self) -> None:
@@ -751,7 +772,7 @@ class Runtime:
     def estop_status(self) -> EStopStatus:
         """Whether the emergency stop is engaged, since when (sim time) and why."""
         with self._pub_lock:
-            return EStopStatus(self._estop_engaged, self._estop_since_t_s, self._estop_reason)
+            return EStopStatus(self._estop_engaged, self._estop_since_t_s, self._estop_reason, self._estop_latency_s)
 
     def engage_estop(self, reason: str = "operator") -> EStopStatus:
         """Engage the emergency stop; returns once the loop has taken it (its next iteration).
@@ -778,7 +799,7 @@ class Runtime:
     def _estop_blocks(self) -> str | None:
         """Why commands are refused now (engaged, or an engage waiting for the loop), else None."""
         with self._estop_lock:
-            pending = any(engage for engage, _r, _f in self._estop_requests)
+            pending = any(engage for engage, _r, _f, _t in self._estop_requests)
         with self._pub_lock:
             engaged, since, reason = self._estop_engaged, self._estop_since_t_s, self._estop_reason
         if not (engaged or pending):
@@ -791,7 +812,7 @@ class Runtime:
         """Park an e-stop request for the loop thread; without a running loop, take it here."""
         future: concurrent.futures.Future = concurrent.futures.Future()
         with self._estop_lock:
-            self._estop_requests.append((engage, reason, future))
+            self._estop_requests.append((engage, reason, future, time.perf_counter()))
         if not self.running:
             with self._sim_lock:
                 self._apply_estop_requests(self._sim, self._loop)
@@ -811,7 +832,7 @@ class Runtime:
         never raises."""
         with self._estop_lock:
             requests, self._estop_requests = self._estop_requests, []
-        for engage, reason, future in requests:
+        for engage, reason, future, parked_s in requests:
             try:
                 if engage and not self._estop_engaged:
                     if self._paused:  # the vent must happen in the physics, not only in the command
@@ -822,10 +843,12 @@ class Runtime:
                         self._estop_since_t_s = float(self._latest.t_s)
                         self._estop_reason = reason
                     self._enter_safe_state(sim, loop)
+                    with self._pub_lock:
+                        self._estop_latency_s = time.perf_counter() - parked_s
                 elif not engage and self._estop_engaged:
                     with self._pub_lock:
                         self._estop_engaged = False
-                        self._estop_since_t_s = self._estop_reason = None
+                        self._estop_since_t_s = self._estop_reason = self._estop_latency_s = None
                     self._estop_u = None
                     loop.release_estop()
             except Exception as err:  # noqa: BLE001 - the loop must never die
@@ -1333,6 +1356,10 @@ class Runtime:
         return int(round(sim.t_s / sim.dt_s))
 
     def _run(self) -> None:
+        if self._realtime:
+            from console.loop.realtime import make_realtime
+
+            self._scheduler = make_realtime()
         self._rate_samples.clear()
         while not self._stop_event.is_set():
             try:

@@ -1,11 +1,17 @@
-"""``softarm serve``: the runtime, the viser view and the REST API in one process.
+"""``softarm serve``: the control loop in a process of its own, the viser view and the REST API.
 
-:func:`serve` starts the three, reports their URLs, and blocks until SIGINT
-(Ctrl-C) or SIGTERM; then it stops uvicorn, the viewer and the runtime, in that
-order, so both ports are free when it returns. A second signal during that
-stop raises KeyboardInterrupt (the impatient operator's way out). uvicorn runs in a thread of its
-own: its signal handling would re-raise SIGINT at the end, and the main thread
-is the only one that can receive signals.
+:func:`serve` starts the loop process (:mod:`console.loop.process`: the plant, the
+runtime's real-time loop, the recorder), then, in this process (the UI process), the viser
+view and the REST API over a :class:`~console.loop.client.RuntimeClient`; it reports their
+URLs, and blocks until SIGINT (Ctrl-C) or SIGTERM; then it stops uvicorn, the viewer and
+the loop process, in that order, so both ports are free when it returns. A second signal
+during that stop raises KeyboardInterrupt (the impatient operator's way out). uvicorn runs
+in a thread of its own: its signal handling would re-raise SIGINT at the end, and the main
+thread is the only one that can receive signals.
+
+If the loop process dies, this process stays up and says so (``/api/health``'s
+``loop_gone``, the pages); the robot's own heartbeat timeout puts it in its safe state.
+If this process dies, the loop process engages the e-stop and exits cleanly.
 """
 
 from __future__ import annotations
@@ -21,20 +27,17 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING
 
 import uvicorn
 
 from console.access import TOKEN_QUERY, AccessPolicy, check_serve_access
 from console.app import create_app
 from console.control import DEFAULT_MODE
+from console.loop.client import LOOP_GONE_MESSAGE, RuntimeClient
+from console.loop.process import LoopConfig, LoopProcess
 from console.presets import PresetStore
 from console.recorder import DEFAULT_RECORDINGS_DIR
-from console.runtime import Runtime
 from console.viewer import Viewer
-
-if TYPE_CHECKING:
-    from plant.hardware.plant import HardwarePlant
 
 __all__ = ["PortInUseError", "ServeUrls", "bind_socket", "serve"]
 
@@ -106,12 +109,13 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8000,
     viser_port: int = 8080,
-    on_ready: Callable[[ServeUrls], None] | None = None,
+    on_ready: Callable[[ServeUrls, RuntimeClient], None] | None = None,
     stop_event: threading.Event | None = None,
     token: str | None = None,
     recordings_dir: str | None = None,
     record: bool = True,
-    hardware: HardwarePlant | None = None,
+    hardware_file: str | None = None,
+    calibration_file: str | None = None,
     allow_hosts: Sequence[str] = (),
 ) -> None:
     """Run the console until SIGINT/SIGTERM (or ``stop_event``), then stop cleanly.
@@ -123,7 +127,8 @@ def serve(
         host: interface both servers listen on.
         port: REST API and operator page port (fails if taken; 0 picks one).
         viser_port: first port viser tries (it moves up to the next free one).
-        on_ready: called with the URLs once both servers accept connections.
+        on_ready: called with the URLs and the runtime (in the loop process) once both servers
+            accept connections.
         stop_event: set it to stop (besides the signals); for embedding.
         token: the operator token that state-changing requests (REST API) and viser
             clients must give (:mod:`console.access`); required unless ``host`` is loopback
@@ -131,26 +136,25 @@ def serve(
         allow_hosts: ``Host`` names accepted besides loopback and ``host`` (``--allow-host``).
         recordings_dir: where each run's rerun recording goes (default ``recordings/``), with the
             theta files and presets in its ``theta`` and ``presets`` folders.
-        hardware: drive this real robot (:class:`plant.hardware.plant.HardwarePlant`, built with
-            ``connect=False``) instead of a simulated ``plant``: it connects after the controllers'
-            warm-up (no heartbeat gap meanwhile) and before the loop starts, and is closed last.
-
-    Raises (besides the above):
-        plant.hardware.plant.HardwareError: the robot could not be reached or does not match its
-            hardware file; nothing was started.
         record: record every run (:mod:`console.recorder`); False: nothing is written.
+        hardware_file: drive the real robot of this hardware file (plant/hardware/examples/)
+            instead of a simulated ``plant``: the loop process connects to it after the
+            controllers' warm-up (no heartbeat gap meanwhile) and before its loop starts.
+        calibration_file: the robot's zero-pose calibration (with ``hardware_file``).
 
     Raises:
         PortInUseError: ``port`` is taken.
         AccessError (a ValueError): a non-loopback ``host`` without a token, or a short token.
-        ValueError: an unknown plant or controller.
+        LoopStartError: the loop process could not start (an unknown plant or controller, a
+            robot that is not there or does not match its file); nothing was left running.
     """
     token = check_serve_access(host, token)
     policy = AccessPolicy.for_serve(host, token, allow_hosts=allow_hosts)  # before anything starts
     stop = stop_event or threading.Event()
     sock = bind_socket(host, port)
     policy = policy.serving(sock.getsockname()[1])
-    runtime: Runtime | None = None
+    loop: LoopProcess | None = None
+    runtime: RuntimeClient | None = None
     viewer: Viewer | None = None
     server: uvicorn.Server | None = None
     server_thread: threading.Thread | None = None
@@ -171,13 +175,12 @@ def serve(
                 previous_handlers[sig] = signal.signal(sig, on_signal)
         # theta files and presets live beside the recordings (recordings/theta, recordings/presets)
         folder = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
-        factory = (lambda _name: hardware) if hardware is not None else None
-        runtime = Runtime(hardware.info.name if hardware is not None else plant, controller=controller,
-                          recordings_dir=folder, record=record, plant_factory=factory)
+        loop = LoopProcess(LoopConfig(
+            plant=plant, controller=controller, record=record, recordings_dir=str(folder),
+            hardware_file=hardware_file, calibration_file=calibration_file,
+        )).start()
+        runtime = loop.client()
         presets = PresetStore(folder / "presets")
-        if hardware is not None:
-            hardware.connect()  # a clear HardwareError, never a half-connected robot
-        runtime.start()
         viewer = Viewer(runtime, host=host, port=viser_port, presets=presets, policy=policy)
         viewer.start()
         if stop.is_set():  # interrupted while starting
@@ -196,8 +199,8 @@ def serve(
         tuning = app.state.tuning  # a running tuning study, interrupted below (resumable)
         config = uvicorn.Config(
             app, log_level="warning", access_log=False, timeout_graceful_shutdown=3, lifespan="off",
-            # telemetry frames are ~1 kB of JSON: compressing them per client costs the loop's
-            # interpreter lock more than it saves on loopback or a lab network
+            # telemetry frames are ~1 kB of JSON: compressing them per client costs more than it
+            # saves on loopback or a lab network
             ws_per_message_deflate=False,
         )
         server = uvicorn.Server(config)
@@ -211,17 +214,20 @@ def serve(
             if not stop.is_set():
                 raise RuntimeError("the REST API server did not start (see the log above)")
             return
-        # Everything is loaded (numpy, Pinocchio, viser, FastAPI, the URDF: ~250k objects). A full
-        # garbage collection walks all of them, about 75 ms with the interpreter lock held, which
-        # stalls the control loop for some 20 ticks; frozen, they are left out of every collection.
+        # Everything is loaded (numpy, viser, FastAPI, the URDF): a full garbage collection walks
+        # all of it; frozen, it is left out of every collection (the loop process does the same).
         gc.collect()
         gc.freeze()
         if on_ready is not None:
-            on_ready(urls)
+            on_ready(urls, runtime)
+        loop_seen = True
         while not stop.wait(0.25):
             if not server_thread.is_alive():
                 logger.error("the REST API server stopped unexpectedly")
                 break
+            if loop_seen and not loop.alive:
+                loop_seen = False
+                logger.error("%s; the pages say so until you stop softarm serve", LOOP_GONE_MESSAGE)
     finally:
         if server is not None:
             server.should_exit = True
@@ -237,8 +243,8 @@ def serve(
             tuning.close()
         if runtime is not None:
             runtime.stop()
-        if hardware is not None:
-            hardware.close()  # the robot's heartbeat watchdog then puts it in its safe state
+        if loop is not None:
+            loop.stop()  # finishes the recording and closes the robot's connection
         sock.close()
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)  # type: ignore[arg-type]

@@ -354,6 +354,9 @@ class LoopResponse(BaseModel):
     )
     step_time: SpreadModel | None = Field(description="the controller step's wall time (window)")
     worst: list[WorstTickModel] = Field(description="the worst latencies since then, worst first")
+    scheduler: str | None = Field(
+        None, description='what the loop thread got from the scheduler: "fifo 50, cpu 1", "nice -10", '
+        '"normal: no permission" (null: a loop that did not ask, in a library runtime)')
     histogram_bin_us: float = Field(description="width of a histogram bin, us")
     histograms: dict[str, list[int]] | None = Field(
         None, description="with ?histograms=true: counts per bin since then of start_latency, latency, jitter, "
@@ -401,6 +404,7 @@ def loop_response(snap: Snapshot, clients: list[ClientStatus], *, histograms: bo
         jitter=None if d is None else _spread_model(d.jitter),
         step_time=None if d is None else _spread_model(d.step_time),
         worst=[] if d is None else [WorstTickModel(**vars(w)) for w in d.worst],
+        scheduler=snap.scheduler,
         histogram_bin_us=HISTOGRAM_BIN_US,
         histograms=None if not histograms or d is None else {k: _trimmed(d.histograms[k]) for k in HISTOGRAM_KEYS},
         telemetry_clients=[TelemetryClientModel(**vars(c)) for c in clients],

@@ -39,7 +39,7 @@ def chamber_kpa(state: dict) -> np.ndarray:
 
 def test_estop_vents_king_louie_within_one_period_and_latches(kl) -> None:
     rt, client = kl
-    assert client.get("/api/estop").json() == {"engaged": False, "since_t_s": None, "reason": None}
+    assert client.get("/api/estop").json() == {"engaged": False, "since_t_s": None, "reason": None, "latency_ms": None}
     before = client.get("/api/state").json()
     assert not before["estop"] and np.any(np.array(before["u"]) > 1.0)
     p_before = chamber_kpa(before)
@@ -51,7 +51,9 @@ def test_estop_vents_king_louie_within_one_period_and_latches(kl) -> None:
     # (plus one physics step: the published time is that of the last step)
     assert engaged.engaged and engaged.since_t_s - t_request <= KL_PERIOD_S + rt.dt_s + 1e-9
     status = client.get("/api/estop").json()
-    assert status == {"engaged": True, "since_t_s": engaged.since_t_s, "reason": "test"}
+    assert status == {"engaged": True, "since_t_s": engaged.since_t_s, "reason": "test",
+                      "latency_ms": engaged.latency_s * 1e3}
+    assert engaged.latency_s >= 0.0  # how long the loop took to take it (the benchmarks measure it)
     state = client.get("/api/state").json()
     assert state["estop"] and client.get("/api/health").json()["estop"]
     assert state["u"] == [0.0] * 8  # every chamber vented: p_des = p_min = 0 kPa
@@ -85,7 +87,7 @@ def test_estop_vents_king_louie_within_one_period_and_latches(kl) -> None:
     # clearing resumes control from the held input, in the mode selected meanwhile
     response = client.post("/api/estop/clear")
     assert response.status_code == 200, response.text
-    assert response.json() == {"engaged": False, "since_t_s": None, "reason": None}
+    assert response.json() == {"engaged": False, "since_t_s": None, "reason": None, "latency_ms": None}
     wait_until(lambda: rt.snapshot().control.ticks > 10, "the controller to tick again")
     ctl = client.get("/api/controller").json()
     assert ctl["name"] == ctl["active"] == "fs-mpc" and ctl["faults"] == 0
