@@ -1,20 +1,29 @@
 """`softarm tune` (console/tuning): the space file's checks, the study on real experiments
 (no worse than the defaults, reproducible, a console preset out), failures recorded and not
-fatal, resuming after Ctrl-C without repeating finished trials, and Ray giving the process
-pool's results for the same seeds."""
+fatal, Ctrl-C stopping a study at once (however the process was started) and the study
+resuming without repeating finished trials, and Ray giving the process pool's results for
+the same seeds."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import json
+import os
+import signal
+import subprocess
+import sys
 import textwrap
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import optuna
 import pytest
 
 import tuning_fakes
+from conftest import REPO_ROOT, wait_until
 from console.cli import main
 from console.presets import Preset, PresetStore, check_preset
 from console.runtime import Runtime
@@ -155,35 +164,157 @@ def test_failed_and_crashed_trials_are_recorded_and_the_study_goes_on(tmp_path, 
     assert status["trials_failed"] == 3 and status["best"]["params"] == {"controller.weights.alpha": 20.0}
 
 
-def test_an_interrupted_study_resumes_without_repeating_finished_trials(tmp_path, monkeypatch):
+# How SIGINT reaches a study: Python's KeyboardInterrupt (a terminal's Ctrl-C), or ignored, as
+# a shell starts a script's background job (`softarm tune ... &`) and as some CI runners start
+# the tests; Ctrl-C must stop the study either way.
+SIGINT_INHERITED = {"default": signal.default_int_handler, "ignored": signal.SIG_IGN}
+
+
+@pytest.fixture(params=list(SIGINT_INHERITED))
+def sigint_as(request):
+    """This process's SIGINT set as the parameter names for the test, then put back."""
+    previous = signal.signal(signal.SIGINT, SIGINT_INHERITED[request.param])
+    yield request.param
+    signal.signal(signal.SIGINT, previous)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (a zombie, dead and not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _trials(out: Path, state) -> dict[int, float]:
+    study = optuna.load_study(study_name="softarm-tune", storage=f"sqlite:///{out / 'study.db'}")
+    return {t.number: t.params["controller.weights.alpha"] for t in study.trials if t.state == state}
+
+
+def _check_resumed(before: list[tuple[float, int]], log: Path, finished: dict[int, float],
+                   cut_off: dict[int, float], trials: int) -> None:
+    """After the resume: the finished trials were not run again, the cut-off ones once each."""
+    after = [alpha for alpha, _pid in tuning_fakes.calls(log)[len(before):]]
+    assert len(after) == trials - len(finished)
+    for alpha in finished.values():
+        assert alpha in [a for a, _ in before] and alpha not in after  # finished before Ctrl-C: not run again
+    for alpha in cut_off.values():
+        assert after.count(alpha) == 1  # cut off: run again, once, with the same parameters
+
+
+def test_an_interrupted_study_resumes_without_repeating_finished_trials(tmp_path, monkeypatch, sigint_as):
     log = tmp_path / "calls.log"
     monkeypatch.setenv("SOFTARM_TEST_TUNING_LOG", str(log))
-    space = small_space(tmp_path)
+    monkeypatch.setenv("SOFTARM_TEST_TUNING_STUDY_PID", str(os.getpid()))  # where the fake presses Ctrl-C
+    # the fake's returning trials take microseconds; a study deaf to Ctrl-C fails in 1.5 minutes, not 6
+    space = small_space(tmp_path, timeout=30.0)
     opts = TuneOptions(trials=8, workers=2, sampler="random", seed=1, final_runs=False)
     out = tmp_path / "out"
     with pytest.raises(KeyboardInterrupt):
         run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)
     assert json.loads((out / "tune.json").read_text())["state"] == "interrupted"
-    study = optuna.load_study(study_name="softarm-tune", storage=f"sqlite:///{out / 'study.db'}")
-    finished = {t.number: t.params["controller.weights.alpha"] for t in study.trials
-                if t.state == optuna.trial.TrialState.COMPLETE}
-    cut_off = [t.params["controller.weights.alpha"] for t in study.trials
-               if t.state == optuna.trial.TrialState.RUNNING]
-    assert len(finished) == 2 and len(cut_off) == 2  # the first batch told, the second cut off
+    assert signal.getsignal(signal.SIGINT) is SIGINT_INHERITED[sigint_as]  # put back as it was
+    finished = _trials(out, optuna.trial.TrialState.COMPLETE)
+    cut_off = _trials(out, optuna.trial.TrialState.RUNNING)
+    assert len(finished) == 2 and len(cut_off) == 2  # the first batch told, the second cut off (not timed out)
     # the calls before the resume: the cut-off batch's second trial may not have started (loaded machine)
-    before = [float(x) for x in log.read_text().split()]
+    before = tuning_fakes.calls(log)
+    stalled = {pid for _alpha, pid in before[2:]}
+    wait_until(lambda: not any(_alive(pid) for pid in stalled), "the cut-off trials' workers to be gone", 30.0)
     monkeypatch.setenv("SOFTARM_TEST_TUNING_RESUMED", "1")  # the fake's trials return from now on
     status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # the same command again
     assert status["state"] == "done" and status["trials_done"] == 8 and status["trials_failed"] == 0
-    after = [float(x) for x in log.read_text().split()][len(before):]
-    assert len(after) == 8 - len(finished)
-    for alpha in finished.values():
-        assert alpha in before and alpha not in after  # finished before the interruption: not run again
-    for alpha in cut_off:
-        assert after.count(alpha) == 1  # cut off: run again, once, with the same parameters
-    study = optuna.load_study(study_name="softarm-tune", storage=f"sqlite:///{out / 'study.db'}")
-    again = {t.number: t.params["controller.weights.alpha"] for t in study.trials if t.number in finished}
-    assert again == finished
+    _check_resumed(before, log, finished, cut_off, trials=8)
+    assert {n: a for n, a in _trials(out, optuna.trial.TrialState.COMPLETE).items() if n in finished} == finished
+
+
+# `softarm tune` (console.cli.main, its console script's entry point) in a process of its own,
+# the trials' evaluation replaced by a fake as the tests do in process (run_tuning's evaluate)
+SOFTARM_TUNE_WITH_FAKE = (
+    "import functools, sys, tuning_fakes; import console.tuning.study as study; "
+    "study.run_tuning = functools.partial(study.run_tuning, evaluate=getattr(tuning_fakes, sys.argv[1])); "
+    "from console.cli import main; sys.exit(main(sys.argv[2:]))"
+)
+SIGINT_EXIT_S = 30.0  # a study told to stop exits within moments; its trials time out after 120 s
+
+
+@contextlib.contextmanager
+def softarm_tune(args: list[str], env: dict, stderr: Path, sigint) -> Iterator[subprocess.Popen]:
+    """``softarm ARGS[1:]`` with the fake evaluation named ``args[0]``, started with SIGINT at
+    ``sigint`` (SIG_DFL: Python's KeyboardInterrupt). Its stderr goes to a file, not a pipe (its
+    workers inherit it: the command's exit, not theirs, is what counts); it gets a process group
+    of its own, killed on the way out so that a failed test leaves none of its workers running."""
+    with stderr.open("w") as err:
+        proc = subprocess.Popen([sys.executable, "-c", SOFTARM_TUNE_WITH_FAKE, *args], cwd=stderr.parent,
+                                env=env, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, sigint))
+    try:
+        yield proc
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass  # the command and all its workers are gone
+        proc.wait()
+
+
+@pytest.mark.parametrize("inherited", list(SIGINT_INHERITED))
+def test_ctrl_c_stops_softarm_tune_within_seconds_and_the_same_command_resumes(tmp_path, inherited):
+    """SIGINT while both workers run a trial that never returns: the command exits (130), its
+    workers gone, long before the trial timeout; the same command then finishes the study."""
+    space = space_file(tmp_path, SMALL.format(duration=6.0, extra="", timeout=120.0))
+    out, log, stderr = tmp_path / "out", tmp_path / "calls.log", tmp_path / "stderr.txt"
+    args = ["stalling", "tune", "king-louie-steps", "--space", str(space), "--out", str(out),
+            "--trials", "4", "--workers", "2", "--sampler", "random", "--no-final"]
+    env = {**os.environ, "SOFTARM_TEST_TUNING_LOG": str(log),
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT / "tests"), os.environ.get("PYTHONPATH")]))}
+    sigint = signal.SIG_IGN if inherited == "ignored" else signal.SIG_DFL
+
+    with softarm_tune(args, env, stderr, sigint) as proc:
+        wait_until(lambda: len(tuning_fakes.calls(log)) >= 4 or proc.poll() is not None,
+                   "both trials of the second batch to run", timeout_s=180.0, poll_s=0.1)
+        assert proc.poll() is None, stderr.read_text()
+        stalled = {pid for _alpha, pid in tuning_fakes.calls(log)[2:]}
+        proc.send_signal(signal.SIGINT)  # to the command alone, as `kill -INT` does
+        pressed = time.monotonic()
+        try:
+            proc.wait(timeout=SIGINT_EXIT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"softarm tune ({inherited} SIGINT) still runs {SIGINT_EXIT_S:g} s after SIGINT")
+        print(f"softarm tune ({inherited} SIGINT) exited {time.monotonic() - pressed:.2f} s after SIGINT")
+        assert proc.returncode == 130, stderr.read_text()
+        wait_until(lambda: not any(_alive(pid) for pid in stalled), "the cut-off trials' workers to be gone", 30.0)
+    assert "run the same command to go on" in stderr.read_text()
+    assert json.loads((out / "tune.json").read_text())["state"] == "interrupted"
+    finished = _trials(out, optuna.trial.TrialState.COMPLETE)
+    cut_off = _trials(out, optuna.trial.TrialState.RUNNING)
+    assert len(finished) == 2 and len(cut_off) == 2
+
+    before = tuning_fakes.calls(log)
+    with softarm_tune(args, {**env, "SOFTARM_TEST_TUNING_RESUMED": "1"}, stderr, sigint) as proc:
+        assert proc.wait(timeout=300) == 0, stderr.read_text()  # the same command again
+    status = json.loads((out / "tune.json").read_text())
+    assert status["state"] == "done" and status["trials_done"] == 4 and status["trials_failed"] == 0
+    _check_resumed(before, log, finished, cut_off, trials=4)
+
+
+def test_a_killed_softarm_tune_leaves_no_worker_behind(tmp_path):
+    """SIGKILL gives the study no chance to stop its pool: the workers notice their study is
+    gone and exit, their trials cut off (resumable as after Ctrl-C)."""
+    space = space_file(tmp_path, SMALL.format(duration=6.0, extra="", timeout=120.0))
+    out, log, stderr = tmp_path / "out", tmp_path / "calls.log", tmp_path / "stderr.txt"
+    args = ["stalling", "tune", "king-louie-steps", "--space", str(space), "--out", str(out),
+            "--trials", "4", "--workers", "2", "--sampler", "random", "--no-final"]
+    env = {**os.environ, "SOFTARM_TEST_TUNING_LOG": str(log),
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT / "tests"), os.environ.get("PYTHONPATH")]))}
+    with softarm_tune(args, env, stderr, signal.SIG_DFL) as proc:
+        wait_until(lambda: len(tuning_fakes.calls(log)) >= 4 or proc.poll() is not None,
+                   "both trials of the second batch to run", timeout_s=180.0, poll_s=0.1)
+        assert proc.poll() is None, stderr.read_text()
+        stalled = {pid for _alpha, pid in tuning_fakes.calls(log)[2:]}
+        proc.kill()
+        proc.wait(timeout=30)
+        wait_until(lambda: not any(_alive(pid) for pid in stalled), "the orphaned workers to exit", 30.0)
 
 
 def test_resuming_with_another_space_is_refused(tmp_path, study_dir):

@@ -7,7 +7,8 @@ that raises, runs past its timeout (SIGALRM inside the worker) or kills its work
 by one so that only the culprit is blamed) comes back as failed; the study goes on.
 Both pools run the same function on the same documents, so for the same seeds they
 give the same results (:mod:`console.tuning.study` asks and tells in batches, in
-trial order, whatever finishes first).
+trial order, whatever finishes first). Closing a pool stops its workers at once, the
+trials in progress included: that is how Ctrl-C of a study stops within moments.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import multiprocessing
 import os
 import signal
 import tempfile
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -24,6 +26,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 __all__ = ["Task", "LocalPool", "RayPool", "evaluate_experiment", "make_pool"]
+
+_POLL_S = 0.5  # the longest the study's main thread waits on its trials between checks for Ctrl-C
+_STOP_S = 5.0  # a worker that outlives SIGTERM this long is killed
 
 Evaluate = Callable[[dict, "str | None"], dict]
 """evaluate(experiment_doc, out_dir or None) -> the metrics.json run of the tuned controller."""
@@ -82,8 +87,29 @@ def _crashed(task: Task, err: BaseException) -> dict:
     return {"status": "failed", "error": f"the worker died ({type(err).__name__}: {err})", "wall_s": None}
 
 
+_ORPHAN_CHECK_S = 1.0  # how often a worker checks that its study is still there
+
+
 def _init_worker() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the study's to handle
+    """In each worker: Ctrl-C is the study's to handle; and a worker whose study is gone
+    (killed with SIGKILL or SIGTERM: no chance to stop its pool) exits within a second
+    instead of running its trial on for nobody."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    study = os.getppid()
+
+    def exit_when_orphaned() -> None:
+        while os.getppid() == study:
+            time.sleep(_ORPHAN_CHECK_S)
+        os._exit(1)
+
+    threading.Thread(target=exit_when_orphaned, name="softarm-trial-orphan-watch", daemon=True).start()
+
+
+def _running(process: multiprocessing.process.BaseProcess) -> bool:
+    try:
+        return process.is_alive()
+    except ValueError:  # closed by the pool: ended
+        return False
 
 
 class LocalPool:
@@ -106,7 +132,11 @@ class LocalPool:
     def run(self, tasks: list[Task]) -> list[dict]:
         """Every task's result, in the order given."""
         futures = [self._executor.submit(run_task, self.evaluate, t) for t in tasks]
-        wait(futures)
+        # in short waits: Python runs signal handlers (Ctrl-C's KeyboardInterrupt) in the main
+        # thread only, and a blocking wait there wakes only for a signal the kernel hands to that
+        # thread, not for one it hands to another thread of the study (the pool's, the queue's)
+        while wait(futures, timeout=_POLL_S).not_done:
+            pass
         results: list[dict | None] = []
         broken = False
         for f in futures:
@@ -129,12 +159,21 @@ class LocalPool:
         return results  # type: ignore[return-value]
 
     def close(self) -> None:
-        """Stop the workers, a trial in progress included (Ctrl-C must not wait for it)."""
+        """Stop the workers, a trial in progress included (Ctrl-C must not wait for it): SIGTERM,
+        then SIGKILL for any still running a few seconds later."""
         processes = list((getattr(self._executor, "_processes", None) or {}).values())
         self._executor.shutdown(wait=False, cancel_futures=True)
-        for p in processes:
-            if p.is_alive():
-                p.terminate()
+        alive = [p for p in processes if _running(p)]
+        for p in alive:
+            p.terminate()
+        # polled, not joined nor waited on by their sentinels: the pool's own thread reaps them
+        # meanwhile and closes their sentinels
+        deadline = time.monotonic() + _STOP_S
+        while any(_running(p) for p in alive) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for p in alive:
+            if _running(p):
+                p.kill()
 
 
 class RayPool:

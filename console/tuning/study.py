@@ -12,6 +12,10 @@ the robust variations; a trial that breaks a constraint is kept but never best
 while a feasible one exists. When the study is done, the defaults and the best
 are run again in full (the experiment without the space's [trial] changes) and
 the report is written (:mod:`console.tuning.report`).
+
+Ctrl-C (SIGINT) stops a study within moments whatever its trials are doing: the
+workers of the batch in flight are stopped, the state "interrupted" is recorded and
+KeyboardInterrupt goes on to the caller (:class:`_CtrlC`).
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -209,14 +215,49 @@ def _write_status(out_dir: Path, status: dict) -> None:
     tmp.replace(out_dir / "tune.json")
 
 
+class _CtrlC:
+    """While a study runs in the main thread, SIGINT raises KeyboardInterrupt there, whatever
+    disposition the process inherited. A shell starts a script's background jobs (``softarm
+    tune ... &``), and job runners often start their children, with SIGINT ignored, and Python
+    then leaves it ignored: Ctrl-C or ``kill -INT`` would not stop the study, each trial would
+    run to its timeout. A handler of the caller's own (a Python function) is left alone, as is
+    any handler outside the main thread (only it runs Python's signal handlers). :meth:`hold`
+    ignores further presses while the study stops: a second Ctrl-C must not cut short the
+    recording of the state or the stop of the workers. The previous disposition is put back
+    on exit."""
+
+    def __enter__(self) -> _CtrlC:
+        self._previous: Any = None
+        if threading.current_thread() is threading.main_thread():
+            current = signal.getsignal(signal.SIGINT)
+            if current in (signal.SIG_IGN, signal.SIG_DFL, signal.default_int_handler):
+                self._previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        return self
+
+    def hold(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
 def run_tuning(space: TuneSpace, out_dir: Path, opts: TuneOptions, on_progress: Progress | None = None,
                evaluate: Evaluate = evaluate_experiment) -> dict:
     """Run (or resume) the study into ``out_dir``; the final status (also ``OUT/tune.json``).
 
     Raises:
         StudyError: ``out_dir`` holds another study; the sampler cannot run.
-        KeyboardInterrupt: after recording the state ("interrupted") and stopping the pool.
+        KeyboardInterrupt: on SIGINT (Ctrl-C), after recording the state ("interrupted") and
+            stopping the pool (the trials in progress too); the same call then resumes the study.
     """
+    with _CtrlC() as ctrl_c:
+        return _run_study(space, out_dir, opts, on_progress, evaluate, ctrl_c)
+
+
+def _run_study(space: TuneSpace, out_dir: Path, opts: TuneOptions, on_progress: Progress | None,
+               evaluate: Evaluate, ctrl_c: _CtrlC) -> dict:
     from console.tuning import report
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -267,6 +308,7 @@ def run_tuning(space: TuneSpace, out_dir: Path, opts: TuneOptions, on_progress: 
         _write_status(out_dir, status)
         return status
     except KeyboardInterrupt:
+        ctrl_c.hold()  # stopping: record it and stop the workers, whatever is pressed meanwhile
         state = "interrupted"
         _write_status(out_dir, study_status(study, space, opts, state, started))
         raise
@@ -274,5 +316,6 @@ def run_tuning(space: TuneSpace, out_dir: Path, opts: TuneOptions, on_progress: 
         _write_status(out_dir, study_status(study, space, opts, "failed", started))
         raise
     finally:
+        ctrl_c.hold()
         if pool is not None:
-            pool.close()
+            pool.close()  # the workers of a batch in flight too: its trials are not waited for
