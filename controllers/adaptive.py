@@ -38,6 +38,10 @@ every control tick, runs one of these laws (selectable while it runs):
 
 theta is integrated at the control rate (explicit Euler, the thesis's
 "numerically integrated"); q_ref by the exact solution of Eq 4.9 over a tick;
+the composite law's one-step prediction comes from the MPC's own exponential
+of the tick (``ControlOutput.nominal``), its RLS runs compiled
+(:func:`rls_update`), and Phi is evaluated from the continuous model the MPC
+is given, so a step costs little more than CT-MPC's own;
 q_ref = q_goal when :attr:`AdaptiveMPC.reference_passthrough` is set (sine
 goals, as in the thesis). :meth:`AdaptiveMPC.reset` keeps theta (a plant
 reset does not erase what was learnt); :meth:`AdaptiveMPC.reset_theta`
@@ -52,9 +56,10 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any, Sequence
 
 import numpy as np
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from controllers.linearization import LinearModel, discretize, joint_indices
+from controllers.linearization import FixedStateModel, LinearModel, joint_indices
 from controllers.mpc import ControlOutput, LinearizedMPC
 from controllers.regressor import Regressor, default_layout, prediction_layout
 from plant.pneumatic import PneumaticArm
@@ -66,6 +71,8 @@ __all__ = [
     "AdaptiveTelemetry",
     "AdaptiveMPC",
     "ThetaMismatchError",
+    "mrac_law",
+    "rls_update",
 ]
 
 ADAPTIVE_LAWS: tuple[str, ...] = ("none", "mrac-mpc", "mrac-direct", "composite-mpc")
@@ -183,6 +190,78 @@ class AdaptiveTelemetry:
     phi: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
+@njit(cache=True)
+def mrac_law(
+    theta: np.ndarray, phi: np.ndarray, gamma: np.ndarray, sigma: np.ndarray, link_of: np.ndarray,
+    q_err: np.ndarray, deadband: float, dt_s: float, adapt: bool, adapting: np.ndarray, omega: np.ndarray,
+) -> None:
+    """Eq 4.11 over one tick (explicit Euler) and Eq 4.12, in place: outside the
+    deadband (``adapting[i]``: |q_err_i| >= deadband) theta_ij += dt (Gamma_ij
+    Phi_ij q_err_i - sigma_ij |q_err_i| theta_ij); then Omega_i = sum_j theta_ij
+    Phi_ij (zero without ``adapt``: the law "none" keeps theta and feeds no Omega)."""
+    for i in range(q_err.shape[0]):
+        adapting[i] = abs(q_err[i]) >= deadband
+    if not adapt:
+        return
+    for k in range(theta.shape[0]):
+        i = link_of[k]
+        if adapting[i]:
+            e = q_err[i]
+            theta[k] += dt_s * (gamma[k] * phi[k] * e - sigma[k] * abs(e) * theta[k])
+    for k in range(theta.shape[0]):
+        omega[link_of[k]] += theta[k] * phi[k]
+
+
+@njit(cache=True)
+def rls_update(
+    theta: np.ndarray, covariance: np.ndarray, starts: np.ndarray, sizes: np.ndarray, phi: np.ndarray,
+    scales: np.ndarray, delta: np.ndarray, forgetting: float, prior: float, deadband: float,
+) -> None:
+    """One exponentially forgetting RLS step per link (Eq 4.4-4.7 in vector form),
+    in place: link i's parameters ``theta[s:s+k]`` (s, k = starts[i], sizes[i])
+    fitted so that ``h . (theta s) ~= delta_i`` with ``h = -phi / scales``
+    (the regression on Phi / s), its covariance ``covariance[i, :k, :k]`` reset
+    to ``prior I`` when its trace would exceed ``prior k``. A sample with a
+    non-finite value, or whose residual is below ``deadband``, teaches nothing."""
+    for i in range(starts.shape[0]):
+        s0, k = starts[i], sizes[i]
+        y = delta[i]
+        finite = math.isfinite(y)
+        residual = y
+        for j in range(k):
+            h = -phi[s0 + j] / scales[s0 + j]
+            finite = finite and math.isfinite(h)
+            residual -= h * theta[s0 + j] * scales[s0 + j]
+        if not finite or abs(residual) < deadband:
+            continue
+        p = covariance[i]
+        ph = np.empty(k)
+        denom = forgetting
+        for r in range(k):
+            acc = 0.0
+            for c in range(k):
+                acc -= p[r, c] * phi[s0 + c] / scales[s0 + c]
+            ph[r] = acc
+            denom += (-phi[s0 + r] / scales[s0 + r]) * acc
+        trace = 0.0
+        for r in range(k):
+            gain = ph[r] / denom
+            theta[s0 + r] = (theta[s0 + r] * scales[s0 + r] + gain * residual) / scales[s0 + r]
+            for c in range(k):
+                p[r, c] = (p[r, c] - gain * ph[c]) / forgetting
+            trace += p[r, r]
+        if trace > prior * k:
+            for r in range(k):
+                for c in range(k):
+                    p[r, c] = prior if r == c else 0.0
+        else:
+            for r in range(k):
+                for c in range(r + 1, k):
+                    v = 0.5 * (p[r, c] + p[c, r])
+                    p[r, c] = v
+                    p[c, r] = v
+
+
 class PredictionErrorLaw:
     """Recursive least squares on the model's one-step prediction error (ours).
 
@@ -200,22 +279,27 @@ class PredictionErrorLaw:
     element's typical size) so that one prior covariance suits all; the
     covariance is reset to that prior when its trace would exceed it
     (bounded: no wind-up without excitation). A sample with a non-finite
-    value teaches nothing.
+    value teaches nothing. The update is :func:`rls_update`.
     """
 
     def __init__(
         self, regressor: Regressor, scales: np.ndarray, forgetting: float, covariance: float, deadband: float
     ) -> None:
         self.regressor = regressor
-        self.scales = scales  # each element's typical size: RLS runs on Phi / s (one prior for all)
+        self.scales = np.ascontiguousarray(scales, dtype=float)  # each element's typical size: RLS runs on Phi / s
         self.forgetting = forgetting
         self.covariance = covariance
         self.deadband = deadband
         self.theta = np.zeros(regressor.size)
+        self._starts = np.array([seg.start for seg in regressor.segments], dtype=np.int64)
+        self._sizes = np.array([seg.stop - seg.start for seg in regressor.segments], dtype=np.int64)
+        self._cov = np.zeros((len(self._sizes), int(self._sizes.max()), int(self._sizes.max())))
         self.reset_covariance()
 
     def reset_covariance(self) -> None:
-        self._p = [self.covariance * np.eye(s.stop - s.start) for s in self.regressor.segments]
+        self._cov[:] = 0.0
+        for i, k in enumerate(self._sizes):
+            self._cov[i, :k, :k] = self.covariance * np.eye(k)
 
     def omega(self, phi: np.ndarray) -> np.ndarray:
         """This law's part of Omega per link, theta_pe . Phi_pe."""
@@ -224,28 +308,15 @@ class PredictionErrorLaw:
     def update(self, phi: np.ndarray, delta: np.ndarray) -> None:
         """One RLS step per link with regressor ``phi`` (flat) and the missed
         acceleration ``delta`` (per link); non-finite data are skipped."""
-        lam = self.forgetting
-        for i, seg in enumerate(self.regressor.segments):
-            h = -phi[seg] / self.scales[seg]
-            y = delta[i]
-            scaled = self.theta[seg] * self.scales[seg]
-            if not (math.isfinite(y) and np.all(np.isfinite(h))) or abs(y - h @ scaled) < self.deadband:
-                continue
-            p = self._p[i]
-            ph = p @ h
-            k = ph / (lam + h @ ph)
-            scaled = scaled + k * (y - h @ scaled)
-            self.theta[seg] = scaled / self.scales[seg]
-            p = (p - np.outer(k, ph)) / lam
-            if np.trace(p) > self.covariance * p.shape[0]:
-                p = self.covariance * np.eye(p.shape[0])
-            self._p[i] = 0.5 * (p + p.T)
+        rls_update(self.theta, self._cov, self._starts, self._sizes, np.ascontiguousarray(phi, dtype=float),
+                   self.scales, np.ascontiguousarray(delta, dtype=float), float(self.forgetting),
+                   float(self.covariance), float(self.deadband))
 
     def state(self) -> dict[str, Any]:
         return {
             "regressor": [list(link) for link in self.regressor.layout],
             "theta_pe": [self.theta[s].tolist() for s in self.regressor.segments],
-            "covariance": [p.tolist() for p in self._p],
+            "covariance": [self._cov[i, :k, :k].tolist() for i, k in enumerate(self._sizes)],
         }
 
     def load(self, state: dict[str, Any]) -> None:
@@ -253,9 +324,11 @@ class PredictionErrorLaw:
             raise ThetaMismatchError(f"the composite law's state is for the regressor {state.get('regressor')}")
         theta = np.concatenate([np.asarray(link, dtype=float) for link in state["theta_pe"]])
         cov = [np.asarray(p, dtype=float) for p in state["covariance"]]
-        if theta.shape != self.theta.shape or [p.shape for p in cov] != [p.shape for p in self._p]:
+        if theta.shape != self.theta.shape or [p.shape for p in cov] != [(k, k) for k in self._sizes]:
             raise ThetaMismatchError("the saved composite-law state has another regressor layout")
-        self.theta, self._p = theta, cov
+        self.theta = theta
+        for i, p in enumerate(cov):
+            self._cov[i, : p.shape[0], : p.shape[1]] = p
 
 
 class AdaptiveMPC:
@@ -281,7 +354,7 @@ class AdaptiveMPC:
         if self.regressor.n_links != len(mpc.joints):
             raise ValueError(f"the regressor has {self.regressor.n_links} links; the MPC controls {len(mpc.joints)}")
         self._scales = self.regressor.typical_magnitudes(mpc.model)
-        self._link_of = self.regressor.link_of_element()
+        self._link_of = np.ascontiguousarray(self.regressor.link_of_element(), dtype=np.int64)
         self.law = "none"
         self.set_law(law)
         gains = gains or default_adaptive_gains(self.regressor.layout, mpc.model.name, law)
@@ -296,6 +369,13 @@ class AdaptiveMPC:
         self._q_ref: np.ndarray | None = None
         self._target_cache: tuple[np.ndarray, np.ndarray | None, int] | None = None  # (q_goal, targets, age)
         self._pending: tuple[np.ndarray, np.ndarray] | None = None  # (qd_pred of the controlled links, phi)
+        self._fixed_state = FixedStateModel(mpc.model)  # the targets' adapted model at the goal
+        offset = self.regressor.size
+        self._parameter_order = np.concatenate([  # theta's elements, then theta_pe's, link by link
+            np.r_[np.arange(seg.start, seg.stop), offset + np.arange(pe.start, pe.stop)]
+            for seg, pe in zip(self.regressor.segments, self._pe.regressor.segments)
+        ])
+        self._joints = np.asarray(mpc.joints, dtype=int)
         n = len(mpc.joints)
         self.telemetry = AdaptiveTelemetry(np.zeros(n), np.zeros(n), self.parameters(), np.zeros(n), np.zeros(n, bool))
 
@@ -339,9 +419,10 @@ class AdaptiveMPC:
                 f"{[len(link) for link in self.regressor.layout]}"
             )
         self.gains = gains
-        self._gamma = gains.flat("gamma") / self._scales**2
-        self._sigma = gains.flat("sigma")
+        self._gamma = np.ascontiguousarray(gains.flat("gamma") / self._scales**2)
+        self._sigma = np.ascontiguousarray(gains.flat("sigma"))
         self._alpha_ref = np.asarray(gains.alpha_ref, dtype=float)
+        self._decay = np.exp(-self._alpha_ref * self.mpc.dt_s)
         self._deadband = math.radians(gains.deadband_deg)
         self._pe.forgetting, self._pe.deadband = gains.forgetting, gains.prediction_deadband_rad_s2
         if gains.covariance != self._pe.covariance:
@@ -370,10 +451,7 @@ class AdaptiveMPC:
 
     def parameters(self) -> np.ndarray:
         """All adapted parameters, flat in :meth:`parameter_layout`'s order."""
-        parts = []
-        for seg, pe_seg in zip(self.regressor.segments, self._pe.regressor.segments):
-            parts += [self.theta[seg], self._pe.theta[pe_seg]]
-        return np.concatenate(parts)
+        return np.concatenate([self.theta, self._pe.theta])[self._parameter_order]
 
     # -- theta as state --------------------------------------------------------------
     def theta_state(self) -> dict[str, Any]:
@@ -411,7 +489,7 @@ class AdaptiveMPC:
         q_goal = np.asarray(q_goal_rad, dtype=float)
         if q_goal.size == n and len(joints) != n:
             q_goal = q_goal[joints]
-        q = x[n : 2 * n][joints]
+        q = x[n + self._joints]
         if self.reference_passthrough:
             self._q_ref = q_goal.copy()  # sine goals: q_ref = q_goal (Sec 4.2.3)
         elif self._q_ref is None:
@@ -424,14 +502,12 @@ class AdaptiveMPC:
             phi = np.nan_to_num(phi, nan=0.0, posinf=0.0, neginf=0.0)
 
         q_err = self._q_ref - q  # Eq 4.10
-        adapting = np.abs(q_err) >= self._deadband
-        if self.law != "none":
-            e = q_err[self._link_of]
-            grow = self._gamma * phi * e - self._sigma * np.abs(e) * self.theta  # Eq 4.11
-            self.theta += self.dt_s * np.where(adapting[self._link_of], grow, 0.0)
+        adapting = np.empty(len(joints), dtype=bool)
+        omega = np.zeros(len(joints))
+        mrac_law(self.theta, phi, self._gamma, self._sigma, self._link_of, q_err, self._deadband, self.dt_s,
+                 self.law != "none", adapting, omega)  # Eq 4.11, 4.12
         if self.law == "composite-mpc":
             self._learn_from_prediction(x, joints, n)
-        omega = reg.per_link_sum(self.theta * phi) if self.law != "none" else np.zeros(len(joints))
         if self.law == "composite-mpc":
             phi_pe = self._pe.regressor.evaluate(model, x, linear.A, g_accel)
             omega = omega + self._pe.omega(phi_pe)
@@ -446,13 +522,13 @@ class AdaptiveMPC:
             if self.law == "mrac-direct":
                 out = self._direct(out, linear, omega, joints, n)
         if self.law == "composite-mpc":
-            self._pending = (self._predicted_velocity(x, out.u, linear, joints, n), phi_pe)
+            self._pending = (self._predicted_velocity(x, out), phi_pe)
 
         # Eq 4.9 over one tick, exactly (the goal held): q_ref -> q_goal at rate alpha
         if self.reference_passthrough:
             self._q_ref = q_goal.copy()
         else:
-            self._q_ref = q_goal + (self._q_ref - q_goal) * np.exp(-self._alpha_ref * self.dt_s)
+            self._q_ref = q_goal + (self._q_ref - q_goal) * self._decay
         self.telemetry = AdaptiveTelemetry(self._q_ref.copy(), q_err, self.parameters(), omega, adapting, phi)
         return out
 
@@ -494,7 +570,8 @@ class AdaptiveMPC:
         xg[n + np.asarray(joints)] = q_goal
         plus, minus = 2 * n + np.asarray(joints), 3 * n + np.asarray(joints)
         xg[plus], xg[minus] = centre, centre
-        a_matrix, _, c = model.state_matrices(xg)
+        fixed = self._fixed_state(xg)
+        a_matrix, c = fixed.A, fixed.c
         rows = np.asarray(joints)
         accel = (a_matrix @ xg + c)[rows] - self._omega_at(model, xg, a_matrix, c)
         # d accel / d h_k: A's columns p+_k minus p-_k, and the same through Omega's terms
@@ -549,15 +626,18 @@ class AdaptiveMPC:
         u = np.clip(u, model.u_min, model.u_max)
         return ControlOutput(u, out.plan, out.model)
 
-    def _predicted_velocity(self, x: np.ndarray, u: np.ndarray, linear, joints: list[int], n: int) -> np.ndarray:
-        """qd after one tick under ``u`` by the nominal discrete model (no Omega)."""
-        return discretize(linear, self.dt_s).step(x, u)[:n][joints]
+    def _predicted_velocity(self, x: np.ndarray, out: ControlOutput) -> np.ndarray:
+        """qd after one tick under the input applied by the nominal discrete model
+        (no Omega): the tick's own exponential (``out.nominal``), the controlled links' rows."""
+        rows = self._joints
+        nominal = out.nominal
+        return nominal.A[rows] @ x + nominal.B[rows] @ out.u + nominal.w[rows]
 
     def _learn_from_prediction(self, x: np.ndarray, joints: list[int], n: int) -> None:
         if self._pending is None:
             return
         qd_pred, phi = self._pending
-        delta = (x[:n][joints] - qd_pred) / self.dt_s
+        delta = (x[self._joints] - qd_pred) / self.dt_s
         self._pe.update(phi, delta)
 
 

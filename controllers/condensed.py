@@ -14,13 +14,15 @@ u_target = p_target). The states are eliminated (x_k = A^k x0 + ...), so
 each problem is a dense box QP in T * nu variables (:mod:`controllers.qp`).
 
 An exact shortcut keeps the hot path short: the unconstrained minimizer is
-found first by a Riccati recursion (:func:`controllers.kernels.lq_unconstrained`,
-O(T) in the horizon), and a problem whose minimizer already satisfies the
-bounds takes it (for a convex QP that is the constrained optimum) without
-building or solving a QP. Only the others are condensed (a compiled loop over
-the impulse responses A^m B of the weighted states,
-:func:`controllers.kernels.condense`) and sent to the QP solver. A problem the solver fails on falls back to the previous plan,
-shifted by one step and clamped to the bounds, and is counted.
+found first by a Riccati recursion (:func:`controllers.kernels.riccati_kernel`,
+O(T) in the horizon, compiled for the problem's size), and a problem whose
+minimizer already satisfies the bounds takes it (for a convex QP that is the
+constrained optimum) without building or solving a QP. Only the others, the
+problems whose bounds bind, are condensed (a compiled loop over the impulse
+responses A^m B of the weighted states, :func:`controllers.kernels.condense_into`)
+and sent to the QP solver. A problem the solver fails on falls back to the
+previous plan, shifted by one step and clamped to the bounds, and is counted.
+The buffers of all of it are allocated once, with the solver.
 """
 
 from __future__ import annotations
@@ -31,12 +33,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.discretization import AffineModel
-from controllers.kernels import condense, lq_unconstrained
+from controllers.kernels import condense_into, riccati_kernel
 from controllers.qp import BoxQPSolver, make_solver
 
 __all__ = ["QuadraticCost", "Plan", "CondensedMPC"]
-
-
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,7 @@ class CondensedMPC:
         backend: "daqp" or "osqp".
         shortcut: take the unconstrained minimizer where it respects the bounds
             (exact); ``False`` sends every problem to the solver (for benchmarks).
+            Kept as :attr:`shortcut_enabled`.
     """
 
     def __init__(
@@ -96,11 +97,18 @@ class CondensedMPC:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
         self.horizon, self.nx, self.nu, self.batch = horizon, n_states, n_inputs, batch
         self.backend = backend
-        self.shortcut = shortcut
+        self.shortcut_enabled = shortcut
         n_var = horizon * n_inputs
         self._solvers: list[BoxQPSolver] = [make_solver(backend, n_var) for _ in range(batch)]
+        self._riccati = riccati_kernel(n_states, n_inputs)
+        self._plans = np.zeros((batch, n_var))
+        self._inside = np.zeros(batch, bool)
+        self._h = np.zeros((batch, n_var, n_var))  # condensed Hessians of the problems that bind
+        self._f = np.zeros((batch, n_var))
+        self._held = np.zeros((batch, horizon, n_inputs))  # the shifted previous plan: warm start and fallback
         self._previous: np.ndarray | None = None  # (b, T, nu)
         self._bounds_cache: tuple | None = None
+        self._last_qps: tuple = ()
         self.failures = 0
 
     def reset(self) -> None:
@@ -112,7 +120,9 @@ class CondensedMPC:
         """Bounds over the horizon, cached until they change."""
         key = (u_min.tobytes(), u_max.tobytes())
         if self._bounds_cache is None or self._bounds_cache[0] != key:
-            self._bounds_cache = (key, (np.tile(u_min, (1, self.horizon)), np.tile(u_max, (1, self.horizon))))
+            lb = np.ascontiguousarray(np.tile(u_min, (1, self.horizon)), dtype=float)
+            ub = np.ascontiguousarray(np.tile(u_max, (1, self.horizon)), dtype=float)
+            self._bounds_cache = (key, (lb, ub))
         return self._bounds_cache[1]
 
     def solve(
@@ -126,49 +136,104 @@ class CondensedMPC:
         u_max: np.ndarray,
     ) -> Plan:
         """Plan for each problem. Shapes: model (b, ...), x0 and x_ref (b, nx),
-        u_prev, u_min, u_max (b, nu). Never raises on a bad solve."""
-        t0 = time.perf_counter()
-        b, t, nu = self.batch, self.horizon, self.nu
+        u_prev, u_min, u_max (b, nu). Never raises on a bad solve.
+
+        The stages, also callable one by one (``softarm bench`` times them):
+        :meth:`problem`, :meth:`shortcut`, :meth:`condense`, :meth:`solve_binding`,
+        :meth:`finish`."""
+        problem = self.problem(model, x0, x_ref, u_prev, cost, u_min, u_max)
+        binding = self.shortcut(problem)
+        if binding.size:
+            self.condense(problem, binding)
+            self.solve_binding(problem, binding)
+        return self.finish(problem)
+
+    def problem(
+        self, model: AffineModel, x0: np.ndarray, x_ref: np.ndarray, u_prev: np.ndarray, cost: QuadraticCost,
+        u_min: np.ndarray, u_max: np.ndarray,
+    ) -> "_Problem":
+        """The stack's data as the kernels take them (contiguous), with the bounds over the horizon."""
         c = np.ascontiguousarray
         terms = (
-            c(model.A), c(model.B), c(model.w), c(x0), c(x_ref), c(u_prev), c(cost.state_weight),
-            c(cost.rate_weight), c(cost.target_weight), c(cost.u_target), t,
+            c(model.A), c(model.B), c(model.w), c(x0), c(x_ref), c(u_prev), c(cost.state_weight), c(cost.rate_weight),
+            c(cost.target_weight), c(cost.u_target), self.horizon,
         )
         lb, ub = self._bounds(u_min, u_max)
+        b = self.batch
+        return _Problem(terms, lb, ub, u_min, u_max, np.zeros(b, bool), np.zeros(b, bool), ["unconstrained"] * b,
+                        np.zeros(b, int), time.perf_counter())
 
-        # The unconstrained optimum by a Riccati recursion; where it respects the
-        # bounds it is the constrained optimum too, and no QP is built or solved.
-        if self.shortcut:
-            plans, unconstrained = lq_unconstrained(*terms, lb, ub)
+    def shortcut(self, problem: "_Problem") -> np.ndarray:
+        """The unconstrained optimum of every problem by the Riccati recursion; where
+        it respects the bounds it is the constrained optimum too, and no QP is built
+        or solved. Returns the problems whose bounds bind (all of them without the
+        shortcut)."""
+        if self.shortcut_enabled:
+            self._riccati(*problem.terms, problem.lb, problem.ub, self._plans, self._inside)
         else:
-            plans, unconstrained = np.zeros((b, t * nu)), np.zeros(b, bool)
-        ok = unconstrained.copy()
-        fallback = np.zeros(b, bool)
-        status = ["unconstrained"] * b
-        iterations = np.zeros(b, int)
-        solver_time = 0.0
-        if not unconstrained.all():
-            h, f = condense(*terms)
-            previous = self._shifted_previous(u_prev, u_min, u_max).reshape(b, t * nu)
-            for i in np.flatnonzero(~unconstrained):
-                solution = self._solvers[i].solve(h[i], f[i], lb[i], ub[i], previous[i])
-                solver_time += solution.solve_time_s
-                status[i], iterations[i] = solution.status, solution.iterations
-                if solution.ok:
-                    plans[i], ok[i] = solution.x, True
-                else:
-                    plans[i], fallback[i] = previous[i], True
-                    self.failures += 1
-        u = np.clip(plans, lb, ub).reshape(b, t, nu)
+            self._plans[:] = 0.0
+            self._inside[:] = False
+        problem.ok[:] = self._inside
+        return np.flatnonzero(~self._inside)
+
+    def condense(self, problem: "_Problem", binding: np.ndarray) -> None:
+        """H and f of the condensed QPs of the ``binding`` problems (into this solver's buffers)."""
+        condense_into(*problem.terms, binding, self._h, self._f)
+
+    def solve_binding(self, problem: "_Problem", binding: np.ndarray) -> None:
+        """The QP solver on each of the ``binding`` problems (condensed first),
+        warm-started at the shifted previous plan, which is also the fallback."""
+        b, t, nu = self.batch, self.horizon, self.nu
+        u_prev = problem.terms[5]
+        previous = self._shifted_previous(u_prev, problem.u_min, problem.u_max).reshape(b, t * nu)
+        self._last_qps = (problem.lb, problem.ub, previous)
+        for i in binding:
+            solution = self._solvers[i].solve(self._h[i], self._f[i], problem.lb[i], problem.ub[i], previous[i])
+            problem.solver_time_s += solution.solve_time_s
+            problem.status[i], problem.iterations[i] = solution.status, solution.iterations
+            if solution.ok:
+                self._plans[i], problem.ok[i] = solution.x, True
+            else:
+                self._plans[i], problem.fallback[i] = previous[i], True
+                self.failures += 1
+
+    def condensed_qp(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of the last QP problem ``i`` was sent to the solver with: H, f,
+        lb, ub and the warm start (for benchmarks of the solvers)."""
+        lb, ub, warm = self._last_qps
+        return self._h[i].copy(), self._f[i].copy(), lb[i].copy(), ub[i].copy(), warm[i].copy()
+
+    def finish(self, problem: "_Problem") -> Plan:
+        """The plan of every problem, clamped to the bounds (and kept for the next tick)."""
+        u = np.clip(self._plans, problem.lb, problem.ub).reshape(self.batch, self.horizon, self.nu)
         self._previous = u
-        return Plan(u, ok, unconstrained, fallback, status, solver_time, time.perf_counter() - t0, iterations)
+        return Plan(u, problem.ok.copy(), self._inside.copy(), problem.fallback, problem.status, problem.solver_time_s,
+                    time.perf_counter() - problem.started_s, problem.iterations)
 
     def _shifted_previous(self, u_prev: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray:
         """The previous plan advanced one step (last input repeated), clamped;
-        without one, the input applied now held over the horizon."""
+        without one, the input applied now held over the horizon (this solver's buffer)."""
+        held = self._held
         if self._previous is None:
-            held = np.repeat(u_prev[:, None, :], self.horizon, axis=1)
+            held[:] = u_prev[:, None, :]
         else:
-            held = np.concatenate([self._previous[:, 1:], self._previous[:, -1:]], axis=1)
-        return np.clip(held, u_min[:, None, :], u_max[:, None, :])
+            held[:, :-1] = self._previous[:, 1:]
+            held[:, -1] = self._previous[:, -1]
+        return np.clip(held, u_min[:, None, :], u_max[:, None, :], out=held)
 
+
+@dataclass
+class _Problem:
+    """One tick's stack as :class:`CondensedMPC`'s stages pass it along."""
+
+    terms: tuple
+    lb: np.ndarray
+    ub: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    ok: np.ndarray
+    fallback: np.ndarray
+    status: list[str]
+    iterations: np.ndarray
+    started_s: float  # Plan.total_time_s runs from here
+    solver_time_s: float = 0.0

@@ -6,7 +6,12 @@
     expm(dt [[A, B, c], [0, 0, 0]]) = [[A_d, B_d, w], [0, I, 0], [0, 0, 1]].
 
 Everything works on stacks of models (leading batch axes), so the
-Coupling-Torque method discretizes all its per-joint models in one call.
+Coupling-Torque method discretizes all its per-joint models in one call. A
+single model (the control loop's case) takes the structured exponential of
+:func:`controllers.kernels.affine_exponential`, which computes only the top
+rows [A_d, B_d, w] (the rows below are [0, I, 0], [0, 0, 1] at every power):
+the same scaling and squaring and the same Taylor polynomial, in a third of
+the arithmetic of the full augmented matrix.
 """
 
 from __future__ import annotations

@@ -10,7 +10,11 @@ c`` held constant over the MPC horizon, which :func:`discretize` turns into
   The thesis approximated the discrete affine term by ``dT f0`` (Eq 3.20);
   here it is discretized exactly with A and B in one exponential.
 - Fixed-State (Sec 3.2.2): A(x0), B(x0) of Eq 3.8-3.9 / 3.16-3.17 and the
-  gravity term of Eq 3.13, evaluated now and held.
+  gravity term of Eq 3.13, evaluated now and held. :class:`FixedStateModel`
+  builds them from the rigid body's M^-1, C and gravity (Pinocchio) and the
+  arm's constant actuation maps (:mod:`plant.actuation`) in one compiled
+  call, instead of the model's term-by-term ``state_matrices`` (equal to
+  rounding, tested): at every control tick this is the first stage.
 - Coupling-Torque (Eq 3.21-3.38): one small model per joint i, made of the
   entries of the discretized Fixed-State model that belong to joint i's own
   states and inputs (Eq 3.22-3.23, 3.29-3.30); everything else at x0 (the
@@ -33,11 +37,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.discretization import AffineModel, c2d
-from controllers.kernels import decouple_groups
+from controllers.kernels import decouple_groups, fixed_state_model
+from plant.actuation import ActuationForm, actuation_form
 from plant.model import ArmModel
 
 __all__ = [
     "LinearModel",
+    "FixedStateModel",
     "joint_indices",
     "taylor_series",
     "fixed_state",
@@ -76,9 +82,48 @@ def taylor_series(model: ArmModel, x0: np.ndarray, u0: np.ndarray) -> LinearMode
     return LinearModel(a, b, f0 - a @ x0 - b @ u0)
 
 
+class FixedStateModel:
+    """The Fixed-State model of ``model`` (Eq 3.8-3.9 / 3.16-3.17) at a state, fast.
+
+    ``A = [[M^-1 (T_x - [C, 0])], [L_x]]``, ``B = [[M^-1 T_u], [L_u]]``, ``c =
+    [-M^-1 g, 0]``: M^-1, C(q, qd) and the gravity g the arm leaves uncancelled
+    from the rigid body (Pinocchio, the mass-matrix scale included), the
+    constant T and L of :func:`plant.actuation.actuation_form` (rebuilt when
+    the model's parameters are replaced), assembled by
+    :func:`controllers.kernels.fixed_state_model`. Keeps a reference to
+    ``model``, whose payload and mass-matrix scale it follows.
+    """
+
+    def __init__(self, model: ArmModel) -> None:
+        self.model = model
+        self._params: object = None
+        self._form: ActuationForm | None = None
+
+    def form(self) -> ActuationForm:
+        """The actuation maps of the model's parameters as they are now."""
+        if self.model.params is not self._params or self._form is None:
+            self._form = actuation_form(self.model)
+            self._params = self.model.params
+        return self._form
+
+    def __call__(self, x0: np.ndarray) -> LinearModel:
+        m = self.model
+        form = self._form if m.params is self._params else self.form()
+        n, nx, nu = form.torque_x.shape[0], form.torque_x.shape[1], form.torque_u.shape[1]
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        q, qd = x0[n : 2 * n], x0[:n]
+        body = m.body
+        gravity = m.residual_gravity(q) if form.compensated else body.gravity(q)
+        a, b, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
+        fixed_state_model(body.mass_matrix_inverse(q), body.coriolis_matrix(q, qd), gravity, form.torque_x,
+                          form.torque_u, form.rates_x, form.rates_u, a, b, c)
+        return LinearModel(a, b, c)
+
+
 def fixed_state(model: ArmModel, x0: np.ndarray) -> LinearModel:
-    """A(x0), B(x0) and the affine term of Eq 3.5 / 3.13, held over the horizon."""
-    return LinearModel(*model.state_matrices(x0))
+    """A(x0), B(x0) and the affine term of Eq 3.5 / 3.13, held over the horizon
+    (:class:`FixedStateModel`; keep one of those where it is called every tick)."""
+    return FixedStateModel(model)(x0)
 
 
 def decouple(

@@ -14,11 +14,19 @@ Joints that are not controlled keep their input as it is; their effect on
 the controlled ones is held constant over the horizon like CT's coupling.
 The controller is a plain object with explicit state (the previous plan,
 the input it applied, a failure count); it owns no clock and no thread.
+
+A tick is four stages, each one compiled call or a few Pinocchio calls, with
+no numpy glue between them worth the name (``softarm bench`` times them):
+the continuous model (:class:`~controllers.linearization.FixedStateModel`
+for FS and CT; the ABA derivatives for TS), its exact discretization split
+into the problems (:func:`controllers.kernels.discretize_groups`, one
+exponential that exploits the augmented matrix's structure), the Riccati
+recursion for every problem, and for the problems whose bounds bind only,
+condensing and DAQP (:class:`~controllers.condensed.CondensedMPC`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal, Sequence
@@ -29,6 +37,7 @@ from controllers import linearization as lin
 from controllers.condensed import CondensedMPC, Plan, QuadraticCost
 from controllers.discretization import AffineModel
 from controllers.gains import MPCWeights, default_weights, weight_tables
+from controllers.kernels import discretize_groups
 from plant.model import ArmModel
 
 __all__ = ["Method", "METHODS", "LinearizedMPC", "ControlOutput"]
@@ -39,11 +48,18 @@ METHODS: tuple[str, ...] = ("ts", "fs", "ct")
 
 @dataclass
 class ControlOutput:
-    """What one tick decided: the full input ``u`` for the plant and the plan."""
+    """What one tick decided: the full input ``u`` for the plant and the plan.
+
+    ``model`` is the (stacked) discrete model the plan was made with;
+    ``nominal`` the full discrete model of the whole arm at this state without
+    the acceleration offset (``linearize``'s ``accel_offset``), what an
+    adaptive law predicts the next state with.
+    """
 
     u: np.ndarray
     plan: Plan
-    model: AffineModel  # the (stacked) discrete model the plan was made with
+    model: AffineModel
+    nominal: AffineModel | None = None
 
 
 class LinearizedMPC:
@@ -85,11 +101,19 @@ class LinearizedMPC:
             raise ValueError(f"joints must be indices in 0..{model.n_joints - 1}, got {joints}")
         states, inputs = lin.joint_indices(model)
         self._states_per_joint = states.shape[1]
-        self._state_idx = self._arrange(states)
-        self._input_idx = self._arrange(inputs)
+        self._state_idx = np.ascontiguousarray(self._arrange(states), dtype=np.int64)
+        self._input_idx = np.ascontiguousarray(self._arrange(inputs), dtype=np.int64)
         self._q_pos = 1  # q is the second state of each joint (Eq 3.24, 3.32)
-        self._u_min = model.u_min[self._input_idx]  # per problem, fixed
-        self._u_max = model.u_max[self._input_idx]
+        self._u_lo, self._u_hi = model.u_min, model.u_max  # the whole input, fixed
+        self._u_min = self._u_lo[self._input_idx]  # per problem, fixed
+        self._u_max = self._u_hi[self._input_idx]
+        self._fixed_state = lin.FixedStateModel(self.model)
+        self._no_offset = np.zeros(model.n_joints)
+        self._sizes = (model.n_states, model.n_inputs)
+        self._group_shape = self._state_idx.shape + (self._input_idx.shape[1],)
+        k = len(self.joints)  # where each controlled joint's q goal sits in the problems' x_ref
+        self._goal_at = (np.arange(k), np.full(k, self._q_pos)) if method == "ct" else \
+            (np.zeros(k, int), self._q_pos * k + np.arange(k))
         batch, m = self._state_idx.shape
         self._mpc = CondensedMPC(self.horizon, m, self._input_idx.shape[1], batch, backend, shortcut)
         self.backend = backend
@@ -108,10 +132,15 @@ class LinearizedMPC:
         state_w, rate_w, target_w, u_target = weight_tables(self.model, weights, len(self.joints))
         arranged = self._scatter_rows
         self.weights = weights
-        self._cost = QuadraticCost(arranged(state_w), arranged(rate_w), arranged(target_w), arranged(u_target))
+        c = np.ascontiguousarray
+        self._cost = QuadraticCost(c(arranged(state_w)), c(arranged(rate_w)), c(arranged(target_w)),
+                                   c(arranged(u_target)))
 
     def _scatter_rows(self, table: np.ndarray) -> np.ndarray:
-        """A (len(joints), k) table in the problem layout of :meth:`_arrange`."""
+        """A (len(joints), k) table in the problem layout of :meth:`_arrange`
+        (CT's layout is the table itself: one problem per controlled joint)."""
+        if self.method == "ct":
+            return np.ascontiguousarray(table, dtype=float)
         padded = np.zeros((self.model.n_joints, table.shape[1]))
         padded[list(self.joints)] = table
         return self._arrange(padded)
@@ -132,7 +161,7 @@ class LinearizedMPC:
         for TS, the Fixed-State form of Eq 3.8-3.9 / 3.16-3.17 for FS and CT."""
         if self.method == "ts":
             return lin.taylor_series(self.model, x, u)
-        return lin.fixed_state(self.model, x)  # CT is the Fixed-State model split per joint (Sec 3.2.3)
+        return self._fixed_state(x)  # CT is the Fixed-State model split per joint (Sec 3.2.3)
 
     def linearize(
         self,
@@ -150,13 +179,25 @@ class LinearizedMPC:
         discretized exactly with the rest. ``linear`` reuses a
         :meth:`continuous_model` the caller already has.
         """
+        return self._discretize(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float),
+                                accel_offset, linear)[0]
+
+    def _discretize(
+        self, x: np.ndarray, u: np.ndarray, accel_offset: np.ndarray | None, linear: lin.LinearModel | None
+    ) -> tuple[AffineModel, AffineModel]:
+        """:meth:`linearize`'s stacked model, and the nominal full discrete model
+        (without the offset) of the same exponential."""
         linear = linear or self.continuous_model(x, u)
-        if accel_offset is not None:
-            c = linear.c.copy()
-            c[: self.model.n_joints] += accel_offset
-            linear = lin.LinearModel(linear.A, linear.B, c)
-        full = lin.discretize(linear, self.dt_s)
-        return lin.decouple(full, x, u, self._state_idx, self._input_idx)
+        nx, nu = self._sizes
+        batch, ms, mu = self._group_shape
+        a_g, b_g, d_g = np.empty((batch, ms, ms)), np.empty((batch, ms, mu)), np.empty((batch, ms))
+        nominal = np.empty((nx, nx + nu + 1))
+        offset = self._no_offset if accel_offset is None else np.ascontiguousarray(accel_offset, dtype=float)
+        c = np.ascontiguousarray
+        discretize_groups(c(linear.A), c(linear.B), c(linear.c), offset, self.dt_s, x, c(u), self._state_idx,
+                          self._input_idx, a_g, b_g, d_g, nominal)
+        full = AffineModel(nominal[:, :nx], nominal[:, nx : nx + nu], nominal[:, nx + nu])
+        return AffineModel(a_g, b_g, d_g), full
 
     def step(
         self,
@@ -179,28 +220,56 @@ class LinearizedMPC:
         Returns the full input vector (uncontrolled joints keep theirs) and
         the plan. The input is always within the input limits.
         """
-        m = self.model
+        x, u, q_goal = self.tick_inputs(x, q_goal_rad)
+        linear = linear or self.continuous_model(x, u)
+        model, nominal = self.discretize(x, u, linear, accel_offset)
+        problem = self.problem(model, x, u, q_goal, u_target)
+        binding = self._mpc.shortcut(problem)
+        if binding.size:
+            self._mpc.condense(problem, binding)
+            self._mpc.solve_binding(problem, binding)
+        return self.finish(problem, model, nominal)
+
+    # -- the stages of a step (softarm bench times them one by one) --------------
+    @property
+    def solver(self) -> CondensedMPC:
+        """The condensed MPC of the problems (its stages: shortcut, condense, solve_binding)."""
+        return self._mpc
+
+    def tick_inputs(self, x: np.ndarray, q_goal_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, the input held now, the controlled joints' goals), as the stages take them."""
         if self.u_applied is None:
-            self.u_applied = m.rest_input()
-        u = self.u_applied
+            self.u_applied = self.model.rest_input()
         q_goal = np.asarray(q_goal_rad, dtype=float)
-        if q_goal.size == m.n_joints and len(self.joints) != m.n_joints:
+        if q_goal.size == self._no_offset.size and len(self.joints) != self._no_offset.size:
             q_goal = q_goal[list(self.joints)]
-        model = self.linearize(x, u, accel_offset, linear)
-        x0 = x[self._state_idx]
-        x_ref = np.zeros_like(x0)
-        if self.method == "ct":
-            x_ref[:, self._q_pos] = q_goal
-        else:
-            x_ref[0, self._q_pos * len(self.joints) + np.arange(len(self.joints))] = q_goal
-        u_prev = u[self._input_idx]
+        return np.ascontiguousarray(x, dtype=float), self.u_applied, q_goal
+
+    def discretize(
+        self, x: np.ndarray, u: np.ndarray, linear: lin.LinearModel, accel_offset: np.ndarray | None = None
+    ) -> tuple[AffineModel, AffineModel]:
+        """The problems' discrete models (:meth:`linearize`) and the arm's whole
+        discrete model without the offset, from one exponential."""
+        return self._discretize(x, u, accel_offset, linear)
+
+    def problem(self, model: AffineModel, x: np.ndarray, u: np.ndarray, q_goal: np.ndarray,
+                u_target: np.ndarray | None = None):
+        """The stack of problems of this tick for :attr:`solver` (states, goals,
+        previous inputs, cost and bounds laid out per problem)."""
+        x_ref = np.zeros(self._state_idx.shape)
+        x_ref[self._goal_at] = q_goal
         cost = self._cost
         if u_target is not None:
-            cost = dataclasses.replace(cost, u_target=self._scatter_rows(np.asarray(u_target, float)))
-        plan = self._mpc.solve(model, x0, x_ref, u_prev, cost, self._u_min, self._u_max)
-        u_new = u.copy()
-        u_new[self._input_idx] = plan.u[:, 0]
-        u_new = np.clip(u_new, m.u_min, m.u_max)
-        self.u_applied = u_new
-        return ControlOutput(u_new, plan, model)
+            cost = QuadraticCost(cost.state_weight, cost.rate_weight, cost.target_weight,
+                                 self._scatter_rows(np.asarray(u_target, float)))
+        return self._mpc.problem(model, x[self._state_idx], x_ref, u[self._input_idx], cost, self._u_min,
+                                 self._u_max)
 
+    def finish(self, problem, model: AffineModel, nominal: AffineModel | None) -> ControlOutput:
+        """The plan, and the full input it starts with (clipped to the input limits), now held."""
+        plan = self._mpc.finish(problem)
+        u_new = self.u_applied.copy()
+        u_new[self._input_idx] = plan.u[:, 0]
+        np.clip(u_new, self._u_lo, self._u_hi, out=u_new)
+        self.u_applied = u_new
+        return ControlOutput(u_new, plan, model, nominal)

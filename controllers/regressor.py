@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from numba import njit
 
 from plant.model import ArmModel
 
@@ -133,6 +134,7 @@ class Regressor:
         self._g = np.flatnonzero(kinds == "g"), rows[kinds == "g"]
         self._one = np.flatnonzero(kinds == "1")
         self._needs_dynamics = bool(self._m[0].size or self._g[0].size)
+        self._compiled = (*self._a, *self._g, self._one)  # what _state_terms reads
         self._derivative_index: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
 
     @property
@@ -150,6 +152,10 @@ class Regressor:
         (Eq 3.8 / 3.16) at that state; ``gravity_accel`` is M^-1 G at x when
         the caller has it (it saves two rigid-body calls)."""
         phi = np.empty(self.size)
+        if gravity_accel is not None and not self._m[0].size:  # the control loop's case: one compiled call
+            _state_terms(np.ascontiguousarray(a_matrix, dtype=float), np.ascontiguousarray(x, dtype=float),
+                         np.ascontiguousarray(gravity_accel, dtype=float), *self._compiled, phi)
+            return phi
         idx, rows, cols = self._a
         phi[idx] = a_matrix[rows, cols] * x[cols]
         phi[self._one] = 1.0
@@ -205,3 +211,18 @@ class Regressor:
     def link_of_element(self) -> np.ndarray:
         """For each flat element, the index of its link (in the controlled links)."""
         return self._link_of.copy()
+
+
+@njit(cache=True)
+def _state_terms(
+    a_matrix: np.ndarray, x: np.ndarray, gravity_accel: np.ndarray, a_idx: np.ndarray, a_rows: np.ndarray,
+    a_cols: np.ndarray, g_idx: np.ndarray, g_rows: np.ndarray, one_idx: np.ndarray, out: np.ndarray,
+) -> None:
+    """Phi's ``a[m,n]`` terms a_mn x_n, ``g[i]`` terms and constants into ``out``
+    (what :meth:`Regressor.evaluate` does with numpy, in one call)."""
+    for k in range(a_idx.shape[0]):
+        out[a_idx[k]] = a_matrix[a_rows[k], a_cols[k]] * x[a_cols[k]]
+    for k in range(g_idx.shape[0]):
+        out[g_idx[k]] = gravity_accel[g_rows[k]]
+    for k in range(one_idx.shape[0]):
+        out[one_idx[k]] = 1.0

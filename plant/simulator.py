@@ -15,6 +15,12 @@ Given the same seed and the same sequence of calls, the trajectory is bit-for-bi
 the same.
 
 The simulator owns no thread and no clock: the console advances it.
+
+Two backends give the same trajectories (to rounding): ``"reference"``, this
+class, which calls the model's ``xdot`` from Python at every RK4 stage, and
+``"compiled"``, :class:`plant.compiled_simulator.CompiledSimulatedPlant`,
+which integrates in numba (fast enough to tune at scale). Pick one with
+:func:`make_simulated_plant` or ``SimulatedPlant.create(..., backend=...)``.
 """
 
 from __future__ import annotations
@@ -33,7 +39,9 @@ from plant.interface import Command, Fault, Measurement, PlantInfo, WriteStatus
 from plant.model import ArmModel, validate_payload
 from plant.pneumatic import PneumaticArm
 
-__all__ = ["SimConfig", "SimulatedPlant"]
+__all__ = ["SimConfig", "SimulatedPlant", "SIM_BACKENDS", "make_simulated_plant"]
+
+SIM_BACKENDS = ("reference", "compiled")
 
 
 @dataclass(frozen=True)
@@ -146,11 +154,12 @@ class SimulatedPlant:
         config: SimConfig | None = None,
         seed: int = 0,
         joints: tuple[str, ...] | None = None,
+        backend: str = "reference",
     ) -> "SimulatedPlant":
         """A simulator of plant ``name`` (see :func:`plant.load_model`; ``joints``
-        keeps a sub-arm, the other joints locked)."""
+        keeps a sub-arm, the other joints locked) on ``backend`` (:data:`SIM_BACKENDS`)."""
         config = config or SimConfig()
-        return cls(load_model(name, payload_kg, config.payload_location, joints), config, seed)
+        return make_simulated_plant(load_model(name, payload_kg, config.payload_location, joints), config, seed, backend)
 
     @staticmethod
     def _apply_deviations(model: ArmModel, config: SimConfig) -> ArmModel:
@@ -330,3 +339,17 @@ class SimulatedPlant:
         while self._next_event < len(self._schedule) and self._schedule[self._next_event][0] <= self.t_s + 1e-12:
             self.set_payload(self._schedule[self._next_event][1])
             self._next_event += 1
+
+
+def make_simulated_plant(
+    true_model: ArmModel, config: SimConfig | None = None, seed: int = 0, backend: str = "reference"
+) -> SimulatedPlant:
+    """A simulator of ``true_model`` on ``backend``: "reference" (:class:`SimulatedPlant`)
+    or "compiled" (:class:`plant.compiled_simulator.CompiledSimulatedPlant`)."""
+    if backend == "reference":
+        return SimulatedPlant(true_model, config, seed)
+    if backend == "compiled":
+        from plant.compiled_simulator import CompiledSimulatedPlant  # it builds on this module
+
+        return CompiledSimulatedPlant(true_model, config, seed)
+    raise ValueError(f"unknown simulator backend {backend!r}; choose one of {', '.join(SIM_BACKENDS)}")

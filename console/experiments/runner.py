@@ -1,10 +1,10 @@
-"""Run an experiment headless: simulate, measure, report (DESIGN.md contract).
+"""Run an experiment headless: simulate, measure, report (docs/architecture.md, "Contracts").
 
 ``run_experiment(experiment, out_dir)`` runs every controller of the
 experiment against the same simulated plant and goal script, and writes
 into ``out_dir``:
 
-- ``metrics.json`` (the contract of DESIGN.md: per run, per link, the step
+- ``metrics.json`` (the contract of docs/architecture.md: per run, per link, the step
   metrics, the controller's step time and its solver failures),
 - one ``<label>.rrd`` rerun recording per run,
 - ``responses.png`` (q and q_goal per link, all controllers) and, for
@@ -43,7 +43,7 @@ from controllers.registry import ADAPTIVE_NAMES, make_controller
 from plant import Command
 from plant.impedance import ImpedanceArm
 from plant.integrators import rk4_step
-from plant.simulator import SimConfig, SimulatedPlant
+from plant.simulator import SimConfig, SimulatedPlant, make_simulated_plant
 
 __all__ = ["run_experiment", "format_table", "Progress"]
 
@@ -230,7 +230,7 @@ def simulate_closed_loop(
     ctl = controller or _controller(setup, section, dt, horizon, factors)
     if isinstance(ctl, AdaptiveMPC):
         ctl.reference_passthrough = e.goal.kind == "sine"  # thesis: q_ref = q_goal for sines
-    sim = SimulatedPlant(setup.true_model, _sim_config(e), seed=e.seed)
+    sim = make_simulated_plant(setup.true_model, _sim_config(e), seed=e.seed, backend=e.plant.backend)
     n_ticks = int(round((duration_s or e.duration_s) * rate))
     return _run_loop(ctl, sim, setup.goal, n_ticks, dt, progress, section.display)
 
@@ -246,7 +246,7 @@ def warm_up_theta(setup: _Setup, section: ControllerSection, out_dir: Path, prog
     ctl.reference_passthrough = e.goal.kind == "sine"
     bare = setup.true_model.with_payload(0.0)
     config = dataclasses.replace(_sim_config(e), payload_schedule=())
-    sim = SimulatedPlant(bare, config, seed=e.seed + 1)
+    sim = make_simulated_plant(bare, config, seed=e.seed + 1, backend=e.plant.backend)
     warmup = e.adaptation.warmup_s
     repeats = e.goal.model_copy(update={"n_steps": max(e.goal.n_steps, math.ceil(warmup / e.goal.hold_s) + 1)})
     goal = _goal(e.model_copy(update={"goal": repeats}), setup.true_model.n_joints, setup.joints)

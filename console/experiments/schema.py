@@ -5,8 +5,8 @@ number is finite and a number (``true`` is not 1, ``"8"`` is not 8: the types ar
 strict, :data:`console.api_common.StrictNumber`), and ``--set dotted.key=value``
 overrides are applied to the document before validation, so a typo in an override
 fails as loudly as one in the file. There are at most :data:`MAX_OVERRIDES`
-overrides of at most :data:`MAX_OVERRIDE_CHARS` characters each. See the README
-("Experiments") for the format.
+overrides of at most :data:`MAX_OVERRIDE_CHARS` characters each. See docs/experiments.md
+("The file format and metrics.json") for the format.
 """
 
 from __future__ import annotations
@@ -70,6 +70,7 @@ class PlantSection(_Section):
     pressure_saturation_kpa: Positive | None = None
     valve_flow_limit_kpa_s: Positive | None = None
     initial_q_deg: tuple[Finite, ...] | None = None
+    backend: Literal["reference", "compiled"] = "reference"  # the simulator (plant.simulator.make_simulated_plant)
 
 
 class ControllerModelSection(_Section):
@@ -199,7 +200,7 @@ class ReportSection(_Section):
 
 
 class Experiment(_Section):
-    """A headless experiment (see the module docstring and the README)."""
+    """A headless experiment (see the module docstring and docs/experiments.md)."""
 
     name: str
     description: str = ""

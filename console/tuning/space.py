@@ -320,6 +320,10 @@ def load_space(experiment: str, space_path: str | Path) -> TuneSpace:
     run, label = _select_controller(doc, space.get("controller"))
     full = copy.deepcopy(doc)
     full["controllers"] = [run]
+    # trials (and the final full runs) on the compiled simulator: the reference simulator's
+    # trajectories within the integration tolerance (tests/test_compiled_simulator.py), about
+    # twice the trials a minute; a space's [trial] may still ask "plant.backend" = "reference"
+    full.setdefault("plant", {}).setdefault("backend", "compiled")
     full.get("tuning", {}).pop("trials", None)
     trial = dict(space.get("trial") or {})
     timeout_s = _number("trial.timeout_s", trial.pop("timeout_s", 600.0))
