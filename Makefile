@@ -1,6 +1,8 @@
 # softarm: the two set-up commands are `make serve` and `make test` (README).
 # Both create .venv when missing and install the pinned versions of
-# constraints.txt; re-running them installs nothing new.
+# constraints.txt; re-running them installs nothing new. `make docs` builds the
+# documentation into site/ (offline); `make screenshots` refreshes the images
+# the docs show (docs/images/) from the browser walk-through test.
 
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
@@ -9,9 +11,10 @@ PIP    := $(BIN)/python -m pip
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP_RUN  := $(VENV)/.installed-run
 STAMP_TEST := $(VENV)/.installed-test
+STAMP_DOCS := $(VENV)/.installed-docs
 PLANT ?= king-louie
 
-.PHONY: serve test install install-test chromium lock clean
+.PHONY: serve test docs screenshots results install install-test install-docs chromium lock clean
 
 serve: install
 	$(BIN)/softarm serve --plant $(PLANT)
@@ -19,8 +22,25 @@ serve: install
 test: install-test chromium
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
+# The documentation, strict (a broken link, a missing page or a docstring griffe cannot read
+# fails), into site/. Nothing is fetched: the HTTP API page comes from the app's OpenAPI
+# document and the results tables from docs/results/*.json (scripts/docs_hooks.py).
+docs: install-docs
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
+# The screenshots of the docs and the README, taken by the five-minute walk in Chromium
+# (tests/test_browser_walkthrough.py); `make test` writes its own into test-artifacts/.
+screenshots: install-test chromium
+	SOFTARM_SCREENSHOTS_DIR=docs/images $(BIN)/python -m pytest tests/test_browser_walkthrough.py $(PYTEST_ARGS)
+
+# The results tables of the docs: run the shipped experiments and write docs/results/*.json
+# (tens of minutes; scripts/results.py --help).
+results: install
+	$(BIN)/python scripts/results.py --run
+
 install: $(STAMP_RUN)
 install-test: $(STAMP_TEST)
+install-docs: $(STAMP_DOCS)
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +52,10 @@ $(STAMP_RUN): $(BIN)/python pyproject.toml constraints.txt
 
 $(STAMP_TEST): $(BIN)/python pyproject.toml constraints.txt
 	$(PIP) install --quiet -c constraints.txt -e '.[test]'
+	touch $@ $(STAMP_RUN) $(STAMP_DOCS)
+
+$(STAMP_DOCS): $(BIN)/python pyproject.toml constraints.txt
+	$(PIP) install --quiet -c constraints.txt -e '.[docs]'
 	touch $@ $(STAMP_RUN)
 
 # Debian's Chromium for the browser tests (never `playwright install`).
@@ -47,4 +71,4 @@ lock:
 	$(PIP) freeze --exclude-editable | grep -v '^softarm' > constraints.txt
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info site

@@ -1,6 +1,6 @@
 """What runs and shows: the real-time loop, the FastAPI server, the viser view, the CLI.
 
-``console`` is the only package that owns time and threads (see DESIGN.md). Its
+``console`` is the only package that owns time and threads (see docs/architecture.md). Its
 modules, one concept each:
 
 - :mod:`console.runtime`: :class:`~console.runtime.Runtime`, the simulated plant

@@ -244,7 +244,7 @@ class StepSequence(GoalScript):
     def segments(self) -> list[Segment]:
         """The holds ``(t_start_s, t_end_s, q_goal_rad)``, one per step; the last ends at ``duration_s``.
 
-        These are the step segments of the metrics (DESIGN.md "Metrics,
+        These are the step segments of the metrics (docs/architecture.md, "Metrics,
         defined once"); the hold before the first step is not one.
         """
         ends = np.append(self.times_s[1:], self.duration_s)

@@ -162,7 +162,8 @@ class LeastSquares(_BoundedEstimator):
             ``sum qdd^2`` exceeds this, (rad/s^2)^2. The default 1e-3 is one
             sample of about 2 deg/s^2: a joint at rest gives ~0 and a step of
             the Grub 10-100 rad/s^2 per sample, so it only guards the division.
-        i_max, i_min: the box of the estimate, kg m^2.
+        i_max: the upper end of the estimate's box, kg m^2.
+        i_min: its lower end, kg m^2.
     """
 
     def __init__(
@@ -218,7 +219,8 @@ class RecursiveLeastSquares(_BoundedEstimator):
             within a few samples, as on the thesis's hardware (within 5% in
             0.4 s), while the initial value still carries the estimate through
             the first, near-zero accelerations.
-        i_max, i_min: the box of the estimate, kg m^2.
+        i_max: the upper end of the estimate's box, kg m^2.
+        i_min: its lower end, kg m^2.
     """
 
     def __init__(
@@ -284,7 +286,8 @@ class MovingHorizon(_BoundedEstimator):
             excites the joint (mean qdd^2 of 10-1000 (rad/s^2)^2), little at
             rest, where the data say nothing. The thesis tuned alpha and beta
             without stating them; a larger beta smooths more and rises slower.
-        i_max, i_min: the box, kg m^2 (i_min > 0 stands for the strict 0 < I).
+        i_max: the upper end of the box, kg m^2.
+        i_min: its lower end, kg m^2 (i_min > 0 stands for the strict 0 < I).
     """
 
     def __init__(

@@ -1,6 +1,6 @@
 """Step-response metrics per link, as the thesis reports them (Tables 3.2, 4.2, 4.3).
 
-Definitions (DESIGN.md "Metrics, defined once"). A step segment of a link runs
+Definitions (docs/architecture.md, "Metrics, defined once"). A step segment of a link runs
 from one change of that link's goal to the next. With y0 the angle at the step,
 yf the final value (the last sample before the next step) and the step
 ``yf - y0``:
@@ -86,7 +86,7 @@ class SegmentMetrics:
 class LinkMetrics:
     """One link's metrics, averaged over its segments as in Tables 3.2, 4.2 and 4.3.
 
-    The six metric fields are the metrics.json keys (DESIGN.md "Contracts").
+    The six metric fields are the metrics.json keys (docs/architecture.md, "Contracts").
     ``n_segments`` counts the segments (q_goal error averages over them),
     ``n_steps`` the steps among them (rise, settling and overshoot average
     over those; NaN when there are none).

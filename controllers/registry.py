@@ -1,6 +1,6 @@
 """Controllers by name: what experiments, the bench and the console build.
 
-Names are the contract of DESIGN.md: ``ts-mpc``, ``fs-mpc``, ``ct-mpc``,
+Names are a contract (docs/architecture.md, "Contracts"): ``ts-mpc``, ``fs-mpc``, ``ct-mpc``,
 ``integrator``, ``nl-ctl``, the adaptive ``mrac-mpc`` (Eq 4.8-4.12),
 ``mrac-direct`` (Eq 4.13) and ``composite-mpc`` (ours), all three on CT-MPC
 (:mod:`controllers.adaptive`), and CT-MPC with the Grub's inertia estimated

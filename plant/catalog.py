@@ -1,7 +1,7 @@
 """The three plants and their numbers: ``load_model(name, payload_kg)``.
 
 Every number says where it comes from: "thesis" (Terry 2018), "URDF", or
-"assumed (why)". DESIGN.md lists the ranges used for the assumed pneumatic
+"assumed (why)". docs/architecture.md ("Parameter sources") lists the ranges used for the assumed pneumatic
 values (the same lab's later public models of similar joints): torque per
 chamber pressure about 0.15 N m/kPa, pressure time constant 0.2-1.0 s,
 stiffness 14-90 N m/rad, damping 1-5 N m s/rad.
@@ -69,7 +69,7 @@ def _grub() -> PneumaticArm:
     params = PneumaticParams(
         stiffness_nm_rad=14.0,  # assumed (low end of 14-90: a light 1-DoF joint; +-85 deg at full pressure)
         damping_nms_rad=1.0,  # assumed (low end of 1-5: damping ratio ~0.6 bare, ~0.45 with 3 lb)
-        gamma_plus_nm_kpa=0.15,  # assumed (DESIGN.md: about 0.15 N m/kPa)
+        gamma_plus_nm_kpa=0.15,  # assumed (docs/architecture.md: about 0.15 N m/kPa)
         gamma_minus_nm_kpa=0.15,  # assumed (symmetric chambers)
         alpha_plus_1_s=-4.0,  # assumed (time constant 0.25 s, within 0.2-1.0 s)
         alpha_minus_1_s=-4.0,  # assumed (as alpha+)

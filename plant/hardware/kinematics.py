@@ -261,8 +261,8 @@ class ZeroCalibration:
         """Read a calibration written by :meth:`save`.
 
         Args:
-            plant, sensor_names: when given, the calibration must be for this
-                plant and exactly these sensors.
+            plant: when given, the calibration must be for this plant.
+            sensor_names: when given, the calibration must be for exactly these sensors.
 
         Raises:
             CalibrationMismatchError: another plant or sensor set (a ValueError).

@@ -131,8 +131,10 @@ class HardwarePlant:
         calibration: the zero calibration of the IMU / trackers (None: nominal mounts).
         dt_s: how far :meth:`step` advances the plant clock (the console's physics step).
         connect: connect now (False: build the plant offline; :meth:`connect` later).
-        max_position_error_m, pressure_error_kpa, pressure_error_s: watchdog limits
-            that the hardware file does not (yet) carry (:class:`WatchdogLimits`).
+        max_position_error_m: a watchdog limit that the hardware file does not (yet) carry
+            (:class:`WatchdogLimits`).
+        pressure_error_kpa: likewise.
+        pressure_error_s: likewise.
         check_freeze: flag pose topics that repeat exactly (needs sensor noise).
         clock: the wall clock, seconds (``time.time``; stamps are compared with it).
 

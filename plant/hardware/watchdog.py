@@ -185,7 +185,8 @@ class Watchdog:
         joint_names: the plant's joints (for the jump check's messages).
         now_s: the clock at start: a topic with no message ``stale_s`` after it is stale.
         chamber_names: the pneumatic plants' chambers, input order (pressure check).
-        alpha_1_s, beta_1_s: the chambers' first-order model (Eq 3.12), per chamber.
+        alpha_1_s: the chambers' first-order model (Eq 3.12), alpha per chamber.
+        beta_1_s: its beta, per chamber.
         p_max_kpa: the model's pressures are clipped to [0, p_max_kpa].
         command_timeout_s: the pressure check runs only while commands come at least
             this often (the robot's heartbeat timeout: after it, the robot vents itself).
