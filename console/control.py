@@ -1096,6 +1096,7 @@ class ClosedLoop:
         fault: str | None = None
         error: BaseException | None = None
         t0 = self._clock()
+        compute0 = time.perf_counter()
         due_s = t0 if due_wall_s is None else float(due_wall_s)
         try:
             out = controller.step(m.x, q_goal)
@@ -1116,7 +1117,10 @@ class ClosedLoop:
                 controller.reset(u.copy())
             except Exception:  # noqa: BLE001
                 logger.debug("controller reset after a fault failed too", exc_info=True)
+        # the step on the loop's clock (the deadlines), and what it cost in compute time (shown as
+        # the step time); the same on the wall clock, apart on a simulated one
         step_s = self._clock() - t0
+        compute_s = time.perf_counter() - compute0
         clipped = np.clip(u, self.info.u_min, self.info.u_max)
         was_clipped = not np.array_equal(clipped, u)
         try:
@@ -1124,11 +1128,11 @@ class ClosedLoop:
         except Exception:  # noqa: BLE001
             failures = 0
         now = self._clock()
-        self._peak_step_s = max(self._peak_step_s, step_s)
+        self._peak_step_s = max(self._peak_step_s, compute_s)
         with self._lock:
             self._ticks += 1
-            self._last_step_s = step_s
-            self._step_times_s.append(step_s)
+            self._last_step_s = compute_s
+            self._step_times_s.append(compute_s)
             self._tick_wall_s.append(now)
             self._clamped += int(was_clipped)
             self._solver_failures = failures

@@ -107,6 +107,7 @@ from console.control import (
     validate_mode,
 )
 from console.goal import GoalKind, LiveGoal
+from console.loop.clock import Clock, SimClock
 from console.recorder import DEFAULT_RECORDINGS_DIR, LoopFeed, RunRecorder
 from console.safe_names import safe_path, safe_stem
 
@@ -420,6 +421,9 @@ class Runtime:
         record: write every run (plant and controller mode; a plant switch, a controller
             switch or a reset starts a new one) to ``recordings_dir`` while the loop runs.
             Off by default for library use; ``softarm serve`` turns it on.
+        clock: the loop's clock (default the wall clock, :func:`time.perf_counter`); with a
+            :class:`console.loop.clock.SimClock` drive the loop with :meth:`advance` instead
+            of a thread (tests, experiments, benchmarks: deterministic, no sleeps).
         realtime: the loop thread asks for real-time scheduling as it starts
             (:func:`console.loop.realtime.make_realtime`: SCHED_FIFO, else a nice level,
             pinned to a CPU of its own); ``softarm serve``'s loop process turns it on.
@@ -445,6 +449,7 @@ class Runtime:
         recordings_dir: Path | str | None = None,
         record: bool = False,
         realtime: bool = False,
+        clock: Clock = time.perf_counter,
     ) -> None:
         if tick_s <= 0.0 or not math.isfinite(tick_s):
             raise ValueError(f"tick_s must be a positive number of seconds, got {tick_s}")
@@ -460,6 +465,7 @@ class Runtime:
         self._feed = LoopFeed(RunRecorder(self._recordings_dir), extra_meta={"seed": seed}) if record else None
         self._model_factory = model_factory or load_model
         self._controller_factory = controller_factory or build_controller
+        self._clock = clock
         self._realtime = bool(realtime)
         self._scheduler: str | None = None  # what the loop thread got from the scheduler (realtime)
         self._tick_s = float(tick_s)
@@ -512,18 +518,23 @@ class Runtime:
 
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
+        self._driven = False  # started on a SimClock: advance() runs the loop
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
-        """Start the loop thread (idempotent)."""
-        if self._thread is not None and self._thread.is_alive():
+        """Start the loop thread (idempotent). On a :class:`~console.loop.clock.SimClock` no
+        thread starts: the loop runs when :meth:`advance` drives it."""
+        if self.running:
             return
         self._stop_event.clear()
         with self._sim_lock:
             self._reanchor()
         if self._feed is not None:
             self._feed.start()  # the writer thread; the loop's first row starts a run
+        if isinstance(self._clock, SimClock):
+            self._driven = True
+            return
         self._thread = threading.Thread(target=self._run, name="softarm-runtime", daemon=True)
         self._thread.start()
         logger.info(
@@ -533,6 +544,7 @@ class Runtime:
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the loop thread and wait for it (idempotent)."""
         self._stop_event.set()
+        self._driven = False
         thread, self._thread = self._thread, None
         if thread is not None:
             thread.join(timeout=timeout_s)
@@ -545,7 +557,12 @@ class Runtime:
 
     @property
     def running(self) -> bool:
-        """Whether the loop thread is alive."""
+        """Whether the loop runs: its thread is alive, or (on a SimClock) it was started for
+        :meth:`advance` to drive."""
+        return self._driven or self._thread_alive()
+
+    def _thread_alive(self) -> bool:
+        """Whether a loop thread will take parked requests (else the caller takes them itself)."""
         return self._thread is not None and self._thread.is_alive()
 
     def __enter__(self) -> Runtime:
@@ -812,8 +829,8 @@ class Runtime:
         """Park an e-stop request for the loop thread; without a running loop, take it here."""
         future: concurrent.futures.Future = concurrent.futures.Future()
         with self._estop_lock:
-            self._estop_requests.append((engage, reason, future, time.perf_counter()))
-        if not self.running:
+            self._estop_requests.append((engage, reason, future, self._clock()))
+        if not self._thread_alive():
             with self._sim_lock:
                 self._apply_estop_requests(self._sim, self._loop)
         return future
@@ -844,7 +861,7 @@ class Runtime:
                         self._estop_reason = reason
                     self._enter_safe_state(sim, loop)
                     with self._pub_lock:
-                        self._estop_latency_s = time.perf_counter() - parked_s
+                        self._estop_latency_s = self._clock() - parked_s
                 elif not engage and self._estop_engaged:
                     with self._pub_lock:
                         self._estop_engaged = False
@@ -875,7 +892,7 @@ class Runtime:
         if self._estop_u is None:
             return
         period_s = float(getattr(sim, "write_period_s", 0.0))
-        wall_s = time.perf_counter()
+        wall_s = self._clock()
         if not now and wall_s - self._estop_written_s < period_s:
             return
         self._estop_written_s = wall_s
@@ -1184,7 +1201,7 @@ class Runtime:
         so the loop is not replaced meanwhile). Without a running loop thread, runs it here."""
         loop = self._loop
         future = loop.call_in_loop(fn)
-        if not self.running:
+        if not self._thread_alive():
             with self._sim_lock:
                 loop.run_actions()
         try:
@@ -1254,6 +1271,7 @@ class Runtime:
             mode,
             rest_input=np.asarray(sim.rest_input(), dtype=float),
             factory=self._controller_factory,
+            clock=self._clock,
         )
 
     def _reset_published_locked(self) -> None:
@@ -1278,7 +1296,7 @@ class Runtime:
 
     def _reanchor(self) -> None:
         """Tie sim time to wall time from now on (sim lock held)."""
-        self._anchor_wall_s = time.perf_counter()
+        self._anchor_wall_s = self._clock()
         self._steps_since_anchor = 0
 
     def _record_history(
@@ -1369,10 +1387,36 @@ class Runtime:
                 idle_s = self._tick_s
             self._stop_event.wait(idle_s)
 
+    def advance(self, duration_s: float) -> None:
+        """Run the loop for ``duration_s`` of its :class:`~console.loop.clock.SimClock`, in the
+        calling thread: iteration by iteration, each followed by moving the clock on by the
+        idle time it asked for, exactly as the loop thread sleeps between them against the
+        wall clock. Requests made meanwhile (from this thread) are taken as the loop thread
+        takes them. Deterministic: no thread, no sleep.
+
+        Raises:
+            RuntimeError: the loop thread runs, or the runtime's clock is not a SimClock.
+        """
+        clock = self._clock
+        if not isinstance(clock, SimClock):
+            raise RuntimeError("advance() drives a runtime on a SimClock; this one runs on the wall clock")
+        if self._thread_alive():
+            raise RuntimeError("advance() drives the loop itself: stop the loop thread first")
+        if not self._driven:
+            self.start()  # the recorder's writer, and running = True
+        end_s = clock() + float(duration_s)
+        while clock() < end_s:
+            try:
+                idle_s = self._iterate()
+            except Exception as err:  # noqa: BLE001 - as the loop thread: never dies of its own exceptions
+                self._on_loop_fault(err)
+                idle_s = self._tick_s
+            clock.advance(idle_s)
+
     def _iterate(self) -> float:
         """One iteration of the loop thread: e-stop requests, physics up to the wall clock, a
         control tick when one is due; returns how long to idle before the next."""
-        now_s = time.perf_counter()
+        now_s = self._clock()
         job: tuple[SimulatedPlant, ClosedLoop, Measurement, float, np.ndarray, float] | None = None
         with self._sim_lock:
             sim, loop = self._sim, self._loop
@@ -1416,7 +1460,7 @@ class Runtime:
         # wake-ups added 0..tick_s, 0.5 ms on average, to every tick's latency). The anchor is
         # read without the lock (only a reset moves it; a stale read costs one early wake-up).
         wake_s = self._anchor_wall_s + (self._steps_since_anchor + self._wake_steps(dt_s)) * dt_s
-        slack_s = min(wake_s + _WAKE_MARGIN_S - time.perf_counter(), 2.0 * self._tick_s)
+        slack_s = min(wake_s + _WAKE_MARGIN_S - self._clock(), 2.0 * self._tick_s)
         # Late (slack < 0): no burst of back-to-back iterations. Always idle a little, even
         # when late: Python's locks are not fair, and a loop that re-took the simulator lock
         # at once would starve callers.
@@ -1478,9 +1522,10 @@ class Runtime:
     ) -> None:
         """One control tick: step the controller (no lock held), then write its command
         (``due_wall_s``: when the tick was due, for the deadline accounting)."""
-        t0_s = time.perf_counter()
+        t0_s = self._clock()
+        wall0_s = time.perf_counter()
         u = loop.run_tick(m, t_tick_s, u_held, due_wall_s=due_wall_s)  # never raises; finite, within limits
-        step_s = time.perf_counter() - t0_s
+        step_s = time.perf_counter() - wall0_s  # compute time, whatever the loop's clock
         with self._sim_lock:
             if self._sim is not sim or self._loop is not loop:
                 return  # switched or reset during the step: the command is for a plant that is gone
@@ -1489,17 +1534,17 @@ class Runtime:
             if self._estop_engaged:
                 return  # the safe state is written; the step's command never reaches the plant
             # The plant went on during the step, with the command it held.
-            due = self._due_steps(time.perf_counter(), sim.dt_s)
+            due = self._due_steps(self._clock(), sim.dt_s)
             self._step_physics(sim, due)
             status = sim.write(Command(u))
-            loop.tick_done(time.perf_counter())
+            loop.tick_done(self._clock())
             loop.schedule_next(self._step_index(sim), sim.dt_s)
             with self._pub_lock:
                 self._u = np.asarray(status.applied, dtype=float).copy()
                 self._write_faults = status.faults
             if self._feed is not None:  # one row: the tick's measurement, goal, command and timing
                 since_s = due_wall_s if due_wall_s is not None else t0_s
-                self._feed.row(loop, m, t_tick_s, status.applied, step_s, time.perf_counter() - since_s,
+                self._feed.row(loop, m, t_tick_s, status.applied, step_s, self._clock() - since_s,
                                self._payload_kg, self._estop_engaged, self._estop_reason)
             if due > 0:
                 self._publish(sim.read(), loop)

@@ -20,38 +20,90 @@ from pathlib import Path
 
 import pytest
 
+from console.loop.clock import SimClock
 from console.ports import free_port  # noqa: F401 - the tests take their free ports from here
+from console.runtime import Runtime
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+_DRIVEN: set = set()  # the started SimRuntimes: the waits below drive their loops
+
+
+class SimRuntime(Runtime):
+    """A :class:`console.runtime.Runtime` on a :class:`console.loop.clock.SimClock`, driven by
+    this module's waits (:func:`wait_until`, :func:`wait_sim_s`) instead of a thread: the
+    same loop, iteration by iteration, deterministic whatever the machine's load, and as fast
+    as the machine goes. For the tests of what the loop does; the few that are about real
+    time keep :class:`Runtime`."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("clock", SimClock())
+        super().__init__(*args, **kwargs)
+
+    def start(self) -> None:
+        super().start()
+        _DRIVEN.add(self)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        _DRIVEN.discard(self)
+        super().stop(timeout_s)
+
+
+@pytest.fixture(autouse=True)
+def _no_sim_runtime_outlives_its_test():
+    """A SimRuntime a test left started would turn the next test's wall-clock waits into drives
+    of it (those of longer-lived fixtures, started before the test, are theirs to stop)."""
+    before = set(_DRIVEN)
+    yield
+    for rt in list(_DRIVEN - before):
+        rt.stop()
+
+
 def wait_until(predicate, what: str, timeout_s: float = 30.0, poll_s: float = 0.02):
-    """Poll ``predicate`` until it returns something truthy (and return that);
-    fail after ``timeout_s`` of wall time."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    """Poll ``predicate`` until it returns something truthy (and return that); fail after
+    ``timeout_s`` of wall time, and, while a :class:`SimRuntime` runs (each poll drives it
+    ``poll_s`` on), of its simulated time too (a condition on a server or a thread still gets
+    its wall time; one on the loop gets its sim time, however fast or slow the machine)."""
+    start = time.monotonic()
+    backstop = start + timeout_s * (20.0 if _DRIVEN else 1.0)
+    sim_left_s = timeout_s
+    while True:
         value = predicate()
         if value:
             return value
-        time.sleep(poll_s)
+        now = time.monotonic()
+        if now >= backstop or (now - start >= timeout_s and sim_left_s <= 0.0):
+            break
+        if _DRIVEN and sim_left_s > 0.0:
+            for rt in list(_DRIVEN):
+                rt.advance(poll_s)
+            sim_left_s -= poll_s
+        else:
+            time.sleep(poll_s)
     pytest.fail(f"timed out waiting for {what}")
 
 
 def wait_sim_s(rt, duration_s: float, timeout_s: float = 60.0) -> None:
-    """Wait until the runtime ``rt`` has simulated ``duration_s`` more seconds (a wall-clock
-    deadline of ``timeout_s``)."""
+    """Wait until the runtime ``rt`` has simulated ``duration_s`` more seconds (a
+    :class:`SimRuntime` is driven that far; a real-time one has a wall-clock deadline of ``timeout_s``)."""
+    if rt in _DRIVEN:
+        rt.advance(duration_s)
+        return
     start = rt.sim_time_s()
     wait_until(lambda: rt.sim_time_s() >= start + duration_s, f"{duration_s} s of sim time", timeout_s)
 
 
 class SlowController:
-    """A controller stand-in whose step sleeps ``step_s`` (longer than a control period: deadline
-    misses) and holds the input it was reset to."""
+    """A controller stand-in whose step takes ``step_s`` (longer than a control period: deadline
+    misses) and holds the input it was reset to: on ``clock`` (a SimClock, moved on by the
+    step) or, without one, on the wall clock (it sleeps)."""
 
     failures = 0
 
-    def __init__(self, step_s: float) -> None:
+    def __init__(self, step_s: float, clock: SimClock | None = None) -> None:
         self.step_s = step_s
+        self.clock = clock
         self.u = None
 
     def reset(self, u_applied=None) -> None:
@@ -63,7 +115,10 @@ class SlowController:
         pass
 
     def step(self, x, q_goal_rad):
-        time.sleep(self.step_s)
+        if self.clock is not None:
+            self.clock.advance(self.step_s)
+        else:
+            time.sleep(self.step_s)
         return type("Out", (), {"u": self.u})()
 
 

@@ -15,7 +15,7 @@ import pytest
 from fastapi.routing import APIRoute
 from fastapi.testclient import TestClient
 
-from conftest import REPO_ROOT, free_port, port_is_free, wait_until
+from conftest import SimRuntime, REPO_ROOT, free_port, port_is_free, wait_until
 
 from console.access import (
     MIN_TOKEN_LENGTH,
@@ -38,7 +38,7 @@ HEADER = {"X-Softarm-Token": TOKEN}
 
 @pytest.fixture
 def runtime(tmp_path) -> Iterator[Runtime]:
-    with Runtime("king-louie", controller="open-loop", warm_up=False, theta_dir=tmp_path / "theta") as rt:
+    with SimRuntime("king-louie", controller="open-loop", warm_up=False, theta_dir=tmp_path / "theta") as rt:
         yield rt
 
 
@@ -362,7 +362,7 @@ def test_viser_tabs_over_the_websocket_each_need_the_token(tmp_path) -> None:
             assert time.monotonic() < deadline, f"timed out waiting for {what}"
             await asyncio.sleep(0.05)
 
-    with Runtime("grub", controller="open-loop", warm_up=False, theta_dir=tmp_path) as rt:
+    with SimRuntime("grub", controller="open-loop", warm_up=False, theta_dir=tmp_path) as rt:
         port = free_port()
         viewer = Viewer(rt, port=port, token=TOKEN, presets=PresetStore(tmp_path / "presets"))
         viewer.start()

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_until
+from conftest import SimRuntime, wait_until
 
 from console.app import create_app
 from console.runtime import Runtime

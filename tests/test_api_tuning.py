@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_until
+from conftest import SimRuntime, wait_until
 
 from console.app import create_app
 from console.presets import PresetStore
@@ -27,7 +27,7 @@ TOKEN = "tuning-test-token-0123456789"
 @pytest.fixture
 def console(tmp_path: Path) -> Iterator[tuple[Runtime, TestClient]]:
     """A running King Louie console; recordings (and so recordings/tuning) and presets in tmp_path."""
-    with Runtime("king-louie", warm_up=False, recordings_dir=tmp_path) as rt:
+    with SimRuntime("king-louie", warm_up=False, recordings_dir=tmp_path) as rt:
         app = create_app(rt, None, presets=PresetStore(tmp_path / "presets"))
         with TestClient(app) as client:
             yield rt, client
@@ -108,7 +108,7 @@ def test_a_study_runs_to_done_and_its_best_preset_loads_into_the_running_control
     assert saved.status_code == 200 and saved.json()["weights"] == preset["weights"]
 
     # a Grub console on the same recordings folder lists the study (an earlier server's) but refuses its preset
-    with Runtime("grub", controller="ct-mpc", warm_up=False, recordings_dir=tmp_path, record=False) as grub:
+    with SimRuntime("grub", controller="ct-mpc", warm_up=False, recordings_dir=tmp_path, record=False) as grub:
         grub_store = PresetStore(tmp_path / "grub-presets")
         grub_app = create_app(grub, None, presets=grub_store)
         with TestClient(grub_app) as grub_client:
@@ -141,7 +141,7 @@ def test_a_running_study_can_be_stopped_and_is_then_interrupted(console, tmp_pat
 
 
 def test_starting_and_stopping_need_the_operator_token(tmp_path: Path) -> None:
-    with Runtime("king-louie", warm_up=False, recordings_dir=tmp_path, record=False) as rt:
+    with SimRuntime("king-louie", warm_up=False, recordings_dir=tmp_path, record=False) as rt:
         app = create_app(rt, None, token=TOKEN, presets=PresetStore(tmp_path / "presets"))
         with TestClient(app) as client:
             body = {"space": "king-louie-steps", "trials": 1, "workers": 1}

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import assert_refused, wait_sim_s, wait_until
+from conftest import SimRuntime, assert_refused, wait_sim_s, wait_until
 
 from console.app import create_app
 from console.runtime import Runtime
@@ -41,7 +41,7 @@ def theta_of(client: TestClient) -> list[list[float]]:
 @pytest.fixture
 def kl(tmp_path: Path) -> Iterator[tuple[Runtime, TestClient]]:
     """King Louie under MRAC/MPC, theta files in a temporary directory."""
-    with Runtime("king-louie", controller="mrac-mpc", theta_dir=tmp_path) as rt, \
+    with SimRuntime("king-louie", controller="mrac-mpc", theta_dir=tmp_path) as rt, \
             TestClient(create_app(rt, None)) as client:
         yield rt, client
 
@@ -62,7 +62,7 @@ def learn_something(rt: Runtime, client: TestClient) -> list[list[float]]:
 
 
 def test_mrac_mpc_runs_and_reports_q_ref_omega_and_theta_then_ct_mpc_again(tmp_path: Path) -> None:
-    with Runtime("king-louie", theta_dir=tmp_path) as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("king-louie", theta_dir=tmp_path) as rt, TestClient(create_app(rt, None)) as client:
         assert {"mrac-mpc", "mrac-direct", "composite-mpc"} <= set(client.get("/api/controllers").json())
         assert client.get("/api/state").json()["theta"] is None  # CT-MPC adapts nothing
         assert client.put("/api/controller", json={"name": "mrac-mpc"}).status_code == 200
@@ -109,7 +109,7 @@ def test_the_law_is_switched_live_and_theta_is_kept(kl) -> None:
 
 
 def test_the_law_needs_an_adaptive_controller_and_a_known_name(tmp_path: Path) -> None:
-    with Runtime("grub", theta_dir=tmp_path) as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("grub", theta_dir=tmp_path) as rt, TestClient(create_app(rt, None)) as client:
         response = client.put("/api/adaptive/law", json={"law": "mrac-mpc"})
         assert response.status_code == 409, response.text
         assert "mrac-mpc" in response.json()["detail"]  # says what to select
@@ -138,7 +138,7 @@ def test_a_sine_goal_passes_the_reference_through_and_steps_do_not(kl) -> None:
 
 
 def test_the_grub_offers_the_inertia_estimators_and_the_others_do_not(tmp_path: Path) -> None:
-    with Runtime("grub", theta_dir=tmp_path) as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("grub", theta_dir=tmp_path) as rt, TestClient(create_app(rt, None)) as client:
         assert {"ls-mpc", "rls-mpc", "mhe-mpc"} <= set(client.get("/api/controllers").json())
         assert client.put("/api/controller", json={"name": "rls-mpc"}).status_code == 200
         ticking(rt, "rls-mpc")
@@ -240,7 +240,7 @@ def test_a_theta_file_of_another_plant_or_regressor_is_refused(kl, tmp_path: Pat
 
 def test_theta_file_names_cannot_leave_the_theta_directory(tmp_path: Path) -> None:
     theta_dir = tmp_path / "theta"
-    with Runtime("king-louie", controller="mrac-mpc", theta_dir=theta_dir) as rt, \
+    with SimRuntime("king-louie", controller="mrac-mpc", theta_dir=theta_dir) as rt, \
             TestClient(create_app(rt, None)) as client:
         ticking(rt, "mrac-mpc")
         assert client.post("/api/theta/save", json={"name": "inside"}).status_code == 200

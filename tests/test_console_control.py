@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import SlowController, assert_refused, wait_sim_s, wait_until
+from conftest import SimRuntime, SlowController, assert_refused, wait_sim_s, wait_until
 
 from console.app import create_app
 from console.control import GRUB_ONLY_MODES, ControlSpec, build_controller, control_modes
 from console.goal import build_steps
+from console.loop.clock import SimClock
 from console.runtime import Runtime
 from controllers.gains import MPCWeights, PressureMPCWeights
 from plant.interface import Fault
@@ -49,7 +50,7 @@ class Spy:
 @pytest.fixture
 def kl() -> Iterator[tuple[Runtime, TestClient]]:
     """King Louie under CT-MPC (the console's default) behind the REST API."""
-    with Runtime("king-louie") as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("king-louie") as rt, TestClient(create_app(rt, None)) as client:
         yield rt, client
 
 
@@ -108,7 +109,7 @@ def test_open_loop_commands_need_open_loop(kl) -> None:
 
 def test_a_plant_switch_rebuilds_the_controller_for_the_new_plant() -> None:
     spy = Spy()
-    with Runtime("king-louie", controller="ts-mpc", controller_factory=spy, warm_up=False) as rt:
+    with SimRuntime("king-louie", controller="ts-mpc", controller_factory=spy, warm_up=False) as rt:
         rt.patch_weights({"alpha": [20.0] * 4})
         rt.switch_plant("grub")
         assert rt.controller == "ts-mpc"
@@ -125,7 +126,7 @@ def test_a_plant_switch_rebuilds_the_controller_for_the_new_plant() -> None:
 
 def test_the_controller_has_its_own_nominal_model() -> None:
     spy = Spy()
-    with Runtime("grub", controller_factory=spy, warm_up=False) as rt:
+    with SimRuntime("grub", controller_factory=spy, warm_up=False) as rt:
         controller = spy.last()
         with rt._sim_lock:  # noqa: SLF001 - the true model lives in the simulator
             true_model = rt._sim.true_model  # noqa: SLF001
@@ -150,7 +151,7 @@ def test_reset_restarts_the_controller_with_the_same_mode_and_weights(kl) -> Non
 
 def test_ticks_keep_the_control_rate_in_sim_time() -> None:
     """300 Hz over 1 kHz physics: every tick runs or is counted as skipped, none lost or doubled."""
-    with Runtime("grub") as rt:
+    with SimRuntime("grub") as rt:
         wait_sim_s(rt, 1.0)
     stats = rt.snapshot().control
     step = round(rt.sim_time_s() / 0.001)
@@ -179,7 +180,7 @@ def test_the_api_documents_the_control_endpoints_and_the_gains_from_their_schema
 
 def test_patch_gains_changes_what_the_controller_uses() -> None:
     spy = Spy()
-    with Runtime("king-louie", controller_factory=spy, warm_up=False) as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("king-louie", controller_factory=spy, warm_up=False) as rt, TestClient(create_app(rt, None)) as client:
         before = client.get("/api/gains").json()
         assert before["alpha"] == [10.0] * 4 and set(before) == {"alpha", "beta", "gamma", "p_target_kpa"}
         response = client.patch("/api/gains", json={"alpha": [10, 12, 10, 10]})
@@ -222,7 +223,7 @@ def test_bad_gains_are_refused_and_the_loop_goes_on(kl, body: str, words: list[s
 
 
 def test_baxter_gains_have_no_pressure_target() -> None:
-    with Runtime("baxter", controller="open-loop") as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("baxter", controller="open-loop") as rt, TestClient(create_app(rt, None)) as client:
         gains = client.get("/api/gains").json()
         assert set(gains) == {"alpha", "beta", "gamma"}
         assert gains["gamma"] == [150.0, 700.0, 100.0, 400.0, 100.0, 100.0, 300.0]  # thesis Table 3.1
@@ -236,7 +237,7 @@ def test_baxter_gains_have_no_pressure_target() -> None:
 
 
 def test_a_step_goal_via_the_api_makes_the_arm_follow() -> None:
-    with Runtime("grub") as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("grub") as rt, TestClient(create_app(rt, None)) as client:
         response = client.put("/api/goal", json={"kind": "steps", "amplitude_deg": 20, "hold_s": 30, "joints": [1]})
         assert response.status_code == 200, response.text
         goal = response.json()
@@ -370,7 +371,7 @@ def faulty_factory(output: Callable[[int], np.ndarray], every: int = 2) -> tuple
 def test_a_controller_that_raises_does_not_kill_the_loop() -> None:
     # Every other step raises; the others ask for far too much pressure in one chamber.
     built, factory = faulty_factory(lambda k: np.array([500.0, -50.0]))
-    with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
+    with SimRuntime("grub", controller_factory=factory, warm_up=False) as rt:
         stats = wait_until(lambda: (s := rt.snapshot().control).faults >= 5 and s, "faults")
         assert rt.running and rt.snapshot().stats.running
         assert "RuntimeError: solver exploded" in stats.last_fault
@@ -395,7 +396,7 @@ def test_a_controller_that_raises_does_not_kill_the_loop() -> None:
 
 def test_a_fault_on_a_pneumatic_plant_writes_the_rest_input() -> None:
     _built, factory = faulty_factory(lambda k: np.array([100.0, 20.0]), every=1)  # every step raises
-    with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
+    with SimRuntime("grub", controller_factory=factory, warm_up=False) as rt:
         wait_until(lambda: rt.snapshot().control.faults >= 3, "faults")
         assert rt.command == pytest.approx(rt.rest_input())
 
@@ -408,7 +409,7 @@ def test_a_fault_on_baxter_holds_the_last_valid_command() -> None:
         return held if k == 1 else np.full(7, np.nan)  # one valid command, then NaN
 
     _built, factory = faulty_factory(output, every=10**9)
-    with Runtime("baxter", controller_factory=factory, warm_up=False) as rt:
+    with SimRuntime("baxter", controller_factory=factory, warm_up=False) as rt:
         stats = wait_until(lambda: (s := rt.snapshot().control).faults >= 3 and s, "NaN commands as faults")
         assert "non-finite" in stats.last_fault
         assert rt.command == pytest.approx(held)
@@ -416,7 +417,7 @@ def test_a_fault_on_baxter_holds_the_last_valid_command() -> None:
 
 def test_weights_are_swapped_in_between_steps_never_inside_one() -> None:
     built, factory = faulty_factory(lambda k: np.array([35.0, 35.0]), every=10**9)
-    with Runtime("grub", controller_factory=factory, warm_up=False) as rt:
+    with SimRuntime("grub", controller_factory=factory, warm_up=False) as rt:
         controller = wait_until(lambda: built and built[-1].steps > 3 and built[-1], "the fake to step")
         for k in range(30):
             rt.patch_weights({"alpha": [float(k)]})
@@ -427,8 +428,10 @@ def test_weights_are_swapped_in_between_steps_never_inside_one() -> None:
 
 
 def test_a_slow_controller_misses_deadlines_and_the_physics_goes_on() -> None:
-    # a step of 6 ms, longer than the 3.3 ms control period
-    with Runtime("grub", controller_factory=lambda *args: SlowController(0.006), warm_up=False) as rt:
+    # a step of 6 ms on the loop's clock, longer than the 3.3 ms control period
+    clock = SimClock()
+    with SimRuntime("grub", clock=clock, controller_factory=lambda *args: SlowController(0.006, clock),
+                    warm_up=False) as rt:
         stats = wait_until(lambda: (s := rt.snapshot().control).deadline_misses >= 5 and s, "deadline misses")
         assert stats.skipped_ticks >= 5
         assert stats.faults == 0
@@ -438,7 +441,7 @@ def test_a_slow_controller_misses_deadlines_and_the_physics_goes_on() -> None:
 
 def test_a_goal_for_another_plant_is_refused() -> None:
     kl_script = build_steps(SimulatedPlant.create("king-louie").info, 10.0, 1.0, (0,))
-    with Runtime("grub", controller="open-loop") as rt:
+    with SimRuntime("grub", controller="open-loop") as rt:
         with pytest.raises(ValueError, match="4 joints"):
             rt.start_goal("steps", kl_script, repeat=True)
         assert rt.goal.kind == "hold"

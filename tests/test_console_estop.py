@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_sim_s, wait_until
+from conftest import SimRuntime, wait_sim_s, wait_until
 
 from console.app import create_app
 from console.control import EStopEngagedError
@@ -25,7 +25,7 @@ KL_PERIOD_S = 1.0 / 300.0  # King Louie's control period
 @pytest.fixture
 def kl() -> Iterator[tuple[Runtime, TestClient]]:
     """King Louie under CT-MPC with a step goal on the elbow and the wrist running."""
-    with Runtime("king-louie") as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("king-louie") as rt, TestClient(create_app(rt, None)) as client:
         response = client.put("/api/goal", json={"kind": "steps", "amplitude_deg": 20, "hold_s": 30,
                                                  "joints": [2, 3]})
         assert response.status_code == 200, response.text
@@ -99,7 +99,7 @@ def test_estop_vents_king_louie_within_one_period_and_latches(kl) -> None:
 
 
 def test_estop_on_baxter_holds_the_measured_position() -> None:
-    with Runtime("baxter") as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("baxter") as rt, TestClient(create_app(rt, None)) as client:
         response = client.put("/api/goal", json={"kind": "steps", "amplitude_deg": 20, "hold_s": 30,
                                                  "joints": [3]})
         assert response.status_code == 200, response.text
@@ -118,7 +118,7 @@ def test_estop_on_baxter_holds_the_measured_position() -> None:
 
 
 def test_the_estop_survives_a_plant_reset_and_works_without_a_loop_thread() -> None:
-    rt = Runtime("grub", warm_up=False)  # no loop thread: requests are taken in the caller's thread
+    rt = SimRuntime("grub", warm_up=False)  # no loop thread: requests are taken in the caller's thread
     rt.engage_estop("bench")
     assert rt.estop_status().engaged and np.all(rt.command == 0.0)
     with pytest.raises(EStopEngagedError, match="emergency stop"):

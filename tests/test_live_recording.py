@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from conftest import get_json, port_is_free, send_json, wait_until
+from conftest import SimRuntime, get_json, port_is_free, send_json, wait_until
 from console.goal import build_steps
 from console.recorder import RunRecorder, RunSpec, recording_file_name
 from console.recording import RecordingError, complete_prefix_bytes, read_series, recording_metrics, recording_summary
@@ -256,7 +256,7 @@ def test_controller_faults_and_solver_failures_are_logged(tmp_path: Path) -> Non
     def factory(name, model, spec, weights):
         return Faulty(np.asarray(model.rest_input(), dtype=float))
 
-    with Runtime("grub", controller_factory=factory, warm_up=False, record=True, recordings_dir=tmp_path) as rt:
+    with SimRuntime("grub", controller_factory=factory, warm_up=False, record=True, recordings_dir=tmp_path) as rt:
         wait_until(lambda: rt.snapshot().control.faults >= 3, "faults")
         time.sleep(0.3)
     path = only_file(tmp_path)
@@ -266,7 +266,7 @@ def test_controller_faults_and_solver_failures_are_logged(tmp_path: Path) -> Non
 
 
 def test_the_arm_s_urdf_and_joint_transforms_are_in_the_file(tmp_path: Path) -> None:
-    with Runtime("king-louie", warm_up=False, record=True, recordings_dir=tmp_path) as rt:
+    with SimRuntime("king-louie", warm_up=False, record=True, recordings_dir=tmp_path) as rt:
         rt.start_goal("steps", steps_goal(rt, hold_s=0.5), repeat=True)
         wait_until(lambda: rt.recorder.live_metrics() and rt.recorder.live_metrics()["duration_s"] > 1.5, "1.5 s")
     path = only_file(tmp_path)

@@ -16,7 +16,7 @@ import pytest
 import uvicorn
 from fastapi.testclient import TestClient
 
-from conftest import free_port, wait_until
+from conftest import SimRuntime, free_port, wait_until
 
 from console.app import create_app
 from console.runtime import Runtime
@@ -48,7 +48,7 @@ def faulty() -> Iterator[tuple[Runtime, FaultyPlant, TestClient]]:
         plants.append(FaultyPlant(name))
         return plants[-1]
 
-    with Runtime("grub", controller="ct-mpc", plant_factory=build, warm_up=False) as rt, \
+    with SimRuntime("grub", controller="ct-mpc", plant_factory=build, warm_up=False) as rt, \
             TestClient(create_app(rt, None)) as client:
         wait_until(lambda: rt.snapshot().control.ticks > 10, "the controller to run")
         yield rt, plants[-1], client
@@ -86,7 +86,7 @@ def test_an_exception_in_the_loop_vents_and_latches_and_the_estop_keeps_answerin
 def test_the_rest_estop_does_not_wait_behind_slow_requests(tmp_path) -> None:
     """60 reads that hold every worker thread of the server (the API's sync routes run in a
     pool of 40): the e-stop still engages and answers at once, while all 60 are in flight."""
-    with Runtime("grub", controller="ct-mpc", warm_up=False) as rt:
+    with SimRuntime("grub", controller="ct-mpc", warm_up=False) as rt:
         app = create_app(rt, None)
         release = threading.Event()
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import wait_sim_s, wait_until
+from conftest import SimRuntime, wait_sim_s, wait_until
 
 import plant
 from console.app import create_app
@@ -107,7 +107,7 @@ def test_add_this_pose_appends_a_step_where_the_script_ended_and_keeps_other_lin
 
 def test_the_shipped_demos_parse_for_their_plants_and_name_a_controller_they_have() -> None:
     for name in ("king-louie", "grub"):
-        rt = Runtime(name, warm_up=False)
+        rt = SimRuntime(name, warm_up=False)
         demo = demo_scripts(name)["pick-and-place"]
         script = parse_goal_text(demo.text, rt.info)
         kinds = [e.kind for e in script.events]
@@ -121,7 +121,7 @@ def test_the_shipped_demos_parse_for_their_plants_and_name_a_controller_they_hav
 
 @pytest.fixture
 def kl() -> Iterator[tuple[Runtime, TestClient]]:
-    with Runtime("king-louie") as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("king-louie") as rt, TestClient(create_app(rt, None)) as client:
         yield rt, client
 
 

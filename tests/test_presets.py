@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import assert_refused
+from conftest import SimRuntime, assert_refused
 
 from controllers.adaptive import default_adaptive_gains
 from controllers.gains import PressureMPCWeights
@@ -36,7 +36,7 @@ BAD_NAMES = ("../x", "..%2fx", "..%2F..%2Fetc%2Fpasswd", "/etc/passwd", "a/../..
 def kl(tmp_path: Path) -> Iterator[tuple[Runtime, TestClient, Path]]:
     """King Louie under MRAC/MPC; presets and theta files in temporary folders."""
     folder = tmp_path / "presets"
-    with Runtime("king-louie", controller="mrac-mpc", theta_dir=tmp_path / "theta") as rt, \
+    with SimRuntime("king-louie", controller="mrac-mpc", theta_dir=tmp_path / "theta") as rt, \
             TestClient(create_app(rt, None, presets=PresetStore(folder))) as client:
         yield rt, client, folder
 
@@ -184,7 +184,7 @@ def test_bad_adaptive_gains_in_a_preset_are_refused(kl) -> None:
 
 def test_a_preset_of_another_plant_is_refused(kl, tmp_path: Path) -> None:
     rt, client, folder = kl
-    with Runtime("grub", controller="ct-mpc", warm_up=False) as grub:
+    with SimRuntime("grub", controller="ct-mpc", warm_up=False) as grub:
         with TestClient(create_app(grub, None, presets=PresetStore(folder))) as grub_client:
             assert grub_client.patch("/api/gains", json={"alpha": 42}).status_code == 200
             assert grub_client.put("/api/presets/grub-tuned").status_code == 200

@@ -21,7 +21,7 @@ import pytest
 from fastapi import HTTPException
 from fastapi.testclient import TestClient
 
-from conftest import assert_refused, wait_until
+from conftest import SimRuntime, assert_refused, wait_until
 
 import console.app
 from console.api_experiments import ExperimentJobs
@@ -72,7 +72,7 @@ def served(tmp_path_factory) -> Iterator[tuple[Runtime, TestClient, Path]]:
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(console.app, "ExperimentJobs", functools.partial(ExperimentJobs, command=FAKE_EXPERIMENT))
         mp.setattr(console.app, "TuningJobs", functools.partial(TuningJobs, command=FAKE_TUNE))
-        with Runtime("king-louie", controller="open-loop", warm_up=False, recordings_dir=tmp,
+        with SimRuntime("king-louie", controller="open-loop", warm_up=False, recordings_dir=tmp,
                      theta_dir=tmp / "theta") as rt:
             app = create_app(rt, None, presets=PresetStore(tmp / "presets"))
             with TestClient(app) as client:
@@ -321,7 +321,7 @@ def test_a_tuning_study_never_lands_in_a_folder_an_earlier_study_left(served) ->
 
 @pytest.fixture
 def grub() -> Iterator[tuple[Runtime, TestClient]]:
-    with Runtime("grub", controller="open-loop", warm_up=False) as rt, TestClient(create_app(rt, None)) as client:
+    with SimRuntime("grub", controller="open-loop", warm_up=False) as rt, TestClient(create_app(rt, None)) as client:
         yield rt, client
 
 
@@ -362,7 +362,7 @@ def test_a_corrupt_study_file_a_pydantic_error_a_list_detail_and_a_bug_all_answe
         "experiment": "king-louie-steps.toml", "trials_total": 3, "controller": 5, "objective": ["rms"],
         "best": {"trial": 1, "value": 0.5, "params": {}, "feasible": "maybe"},
     }))
-    with Runtime("king-louie", controller="open-loop", warm_up=False, recordings_dir=tmp_path) as rt:
+    with SimRuntime("king-louie", controller="open-loop", warm_up=False, recordings_dir=tmp_path) as rt:
         app = create_app(rt, None)
 
         @app.get("/test/pydantic-error-inside-a-route")

@@ -18,7 +18,7 @@ import viser
 import websockets
 from viser import _messages as messages
 
-from conftest import free_port, wait_until
+from conftest import SimRuntime, free_port, wait_until
 from viser_wire import CAMERA, connect, wait_for, wire
 
 from console.access import AccessPolicy, ClientTokens
@@ -32,7 +32,7 @@ TOKEN = "lab-token-0123456789abcdef"
 
 @pytest.fixture
 def console(tmp_path) -> Iterator[tuple[Runtime, Viewer]]:
-    with Runtime("grub", controller="open-loop", warm_up=False, theta_dir=tmp_path) as rt:
+    with SimRuntime("grub", controller="open-loop", warm_up=False, theta_dir=tmp_path) as rt:
         viewer = Viewer(rt, port=free_port(), presets=PresetStore(tmp_path / "presets"),
                         policy=AccessPolicy.for_serve("127.0.0.1", TOKEN, ports=(free_port(),)))
         viewer.start()
