@@ -69,6 +69,7 @@ from plant.model import ArmModel
 from console.api_common import error_text, json_text
 from console.deadline import DeadlineStats, DeadlineTracker, summarize
 from console.goal import LiveGoal
+from console.loop.events import EventLog, deg_list
 
 __all__ = [
     "OPEN_LOOP",
@@ -578,6 +579,8 @@ class ClosedLoop:
         adaptive: the plant's adaptive controller to keep (with its theta), e.g. across
             a plant reset; default: built the first time it is needed.
         adaptive_gains: the adaptive gains asked for last (default: the controller's).
+        events: where the loop publishes what it carries out (:mod:`console.loop.events`;
+            default: a log of its own). A runtime gives all its loops one.
     """
 
     def __init__(
@@ -593,6 +596,7 @@ class ClosedLoop:
         clock: Callable[[], float] = time.perf_counter,
         adaptive: AdaptiveMPC | None = None,
         adaptive_gains: AdaptiveGains | None = None,
+        events: EventLog | None = None,
     ) -> None:
         validate_mode(mode, info.name)
         self.info = info
@@ -605,6 +609,8 @@ class ClosedLoop:
         self._check_weights(initial)
         self._rest_input = np.asarray(rest_input, dtype=float).copy()
         self._pressure = info.input_kind == InputKind.PRESSURE
+        self.events = events if events is not None else EventLog()
+        self._t_s = 0.0  # loop thread: the sim time of the iteration or tick under way (the events')
 
         self._lock = threading.Lock()  # requests, and the statistics the loop publishes
         # Requested (any thread, under the lock).
@@ -902,9 +908,14 @@ class ClosedLoop:
         if list(gains.shape()) != sizes:
             raise ValueError(f"adaptive gains for regressor sizes {list(gains.shape())}; "
                              f"{self.info.name}'s regressor has {sizes}")
+        def apply() -> None:
+            old = adaptive.gains
+            adaptive.set_gains(gains)
+            self.events.emit(self._t_s, "adaptive_gains", "adaptive gains changed", old=old, new=gains)
+
         with self._lock:
             self._adaptive_gains = gains
-            self._actions.append((lambda: adaptive.set_gains(gains), concurrent.futures.Future()))
+            self._actions.append((apply, concurrent.futures.Future()))
 
     def call_in_loop(self, fn: Callable[[], Any]) -> concurrent.futures.Future:
         """Run ``fn`` in the loop thread at the start of its next iteration (between two
@@ -973,7 +984,7 @@ class ClosedLoop:
         return ClosedLoop(
             self.info, self._model, self._mode, rest_input=rest_input, factory=self._factory,
             weights=self._weights, spec=self.spec, clock=self._clock,
-            adaptive=self._adaptive, adaptive_gains=self._adaptive_gains,
+            adaptive=self._adaptive, adaptive_gains=self._adaptive_gains, events=self.events,
         )
 
     # ------------------------------------------------------------------ the loop thread
@@ -985,6 +996,7 @@ class ClosedLoop:
             t_s: sim time now (a new controller's first tick is the first at or after it).
             u_held: the input the plant holds now (a new controller is reset to it).
         """
+        self._t_s = float(t_s)
         with self._lock:
             pending_ctl, self._pending_controller = self._pending_controller, None
             pending_weights, self._pending_weights = self._pending_weights, None
@@ -999,10 +1011,14 @@ class ClosedLoop:
                 self._needs_reset = True
                 self._sync_reference = True
             if pending_ctl.law is not None and isinstance(self._controller, AdaptiveMPC):
+                before = self._controller.law
                 try:
                     self._controller.set_law(pending_ctl.law)  # theta kept
                 except Exception as err:  # noqa: BLE001
                     self._record_fault(f"set_law failed: {type(err).__name__}: {err}", err)
+                else:
+                    if same and self._controller.law != before:  # a new controller starts a new run instead
+                        self.events.emit(t_s, "law", f"adaptive law {before} -> {self._controller.law}")
             if not same or pending_ctl.name != self._active_mode:
                 with self._lock:
                     self._active_mode = pending_ctl.name
@@ -1019,6 +1035,7 @@ class ClosedLoop:
             self._goal = pending_goal.stopped(t_s) if self._estopped else pending_goal
             self._events_done_t_s = self._goal.t_start_s - 1e-9  # an event at script time 0 is due
             self._sync_reference = True
+            self._goal_event(t_s)
         if self._sync_reference:
             self._sync_reference = False
             if isinstance(self._controller, AdaptiveMPC):
@@ -1064,8 +1081,19 @@ class ClosedLoop:
         with self._lock:
             if self._pending_goal is not None:
                 self._pending_goal = self._pending_goal.stopped(t_s)
+        was_running = self._goal.script is not None
         self._goal = self._goal.stopped(t_s)
         self._sync_reference = True
+        if was_running:
+            self._goal_event(t_s)
+
+    def _goal_event(self, t_s: float) -> None:
+        goal = self._goal
+        if goal.script is None:
+            self.events.emit(t_s, "goal", f"goal stopped; holding {deg_list(goal.hold_rad)} deg")
+        else:
+            self.events.emit(t_s, "goal", f"goal script started ({goal.kind}{', repeating' if goal.repeat else ''}):\n"
+                                          f"{goal.text() or ''}")
 
     def release_estop(self) -> None:
         """The e-stop cleared (loop thread): the next :meth:`apply_requests` resets the controller
@@ -1091,6 +1119,7 @@ class ClosedLoop:
         """
         controller = self._controller
         assert controller is not None, "run_tick in open loop"
+        self._t_s = float(t_tick_s)
         q_goal = self._goal.q_goal(t_tick_s)
         self.last_q_goal = q_goal  # what this tick tracks (the run recorder records it; loop thread)
         fault: str | None = None
@@ -1135,8 +1164,12 @@ class ClosedLoop:
             self._step_times_s.append(compute_s)
             self._tick_wall_s.append(now)
             self._clamped += int(was_clipped)
+            new_failures = failures - self._solver_failures
             self._solver_failures = failures
             self._tick_pending = (due_s, t0, step_s, float(t_tick_s), self._active_mode)
+        if new_failures > 0:
+            self.events.emit(t_tick_s, "solver", f"solver failures: {failures} in this run (+{new_failures})",
+                             level="WARN")
         if fault is not None:
             self._record_fault(fault, error)
         return clipped
@@ -1200,7 +1233,9 @@ class ClosedLoop:
             except Exception as err:  # noqa: BLE001
                 self._record_fault(f"set_weights failed: {type(err).__name__}: {err}", err)
                 return
-        self._active_weights = weights
+        old, self._active_weights = self._active_weights, weights
+        if weights is not old:
+            self.events.emit(self._t_s, "gains", "MPC weights changed", old=old, new=weights)
 
     def _safe_command(self, u_held: np.ndarray) -> np.ndarray:
         """The rest input of a pneumatic plant (both chambers at rest pressure), else the held command."""
@@ -1230,6 +1265,8 @@ class ClosedLoop:
         with self._lock:
             self._faults += 1
             self._last_fault = message
+            faults = self._faults
+        self.events.emit(self._t_s, "fault", f"controller fault ({faults} in this run): {message}", level="ERROR")
         now = self._clock()
         if message != self._last_logged_fault or now - self._last_fault_log_s > _FAULT_LOG_PERIOD_S:
             self._last_logged_fault, self._last_fault_log_s = message, now

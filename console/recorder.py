@@ -68,6 +68,8 @@ from typing import Any
 
 import numpy as np
 
+from console.loop.events import deg_list, weights_text
+
 __all__ = [
     "DEFAULT_RECORDINGS_DIR",
     "RECORDING_NAME",
@@ -809,13 +811,7 @@ class LoopFeed:
         self._period_s = 0.0
         self._next_sample_t_s = -math.inf
         self._last_t_s = -math.inf
-        self._weights: Any = None
-        self._goal: Any = None
-        self._payload: float | None = None
-        self._estop: bool | None = None
-        self._law: str | None = None
-        self._gains: Any = None
-        self._counts: tuple[int, int] = (0, 0)
+        self._seen = 0  # the loop's last event logged
         self._errors = 0
         self._previous: str | None = None
 
@@ -875,7 +871,7 @@ class LoopFeed:
         self._last_t_s = t_s
         if new_run:
             self._new_run(loop, mode, t_s, payload_kg, estop)
-        self._changes(loop, t_s, payload_kg, estop, estop_reason)
+        self._log_events(loop)
         telemetry, inertia = loop.telemetry_now()
         nan = math.nan
         # a tick's goal is the one its controller step tracked (computed once, in run_tick)
@@ -929,97 +925,29 @@ class LoopFeed:
         self._previous = f"{info.name}/{mode}"
         self._loop, self._mode = loop, mode
         self._period_s = float(loop.spec.period_s)
-        self._weights, self._goal = loop.active_weights, loop.goal
-        self._payload, self._estop = payload_kg, estop
-        self._law = law
-        self._gains = getattr(controller, "gains", None) if adapted else None
-        faults, failures, _last = loop.fault_counts()
-        self._counts = (faults, failures)
-        weights, goal = self._weights, self._goal
+        self._seen = loop.events.last_seq  # what happened before the run is in its start, below
+        weights, goal = loop.active_weights, loop.goal
         previous = spec.previous
         self.recorder.event(
             "run",
             lambda: (f"run started: {spec.plant}, controller {spec.controller}"
                      + (f", law {law}" if law else "") + (f" (previous run: {previous})" if previous else "")
                      + f"; payload {payload_kg:g} kg" + ("; E-STOP ENGAGED" if estop else "")
-                     + f"; weights {_weights_text(weights)}; goal {_goal_text(goal)}"),
+                     + f"; weights {weights_text(weights)}; goal {_goal_text(goal)}"),
             t_s=t_s,
         )
 
-    def _changes(self, loop, t_s: float, payload_kg: float, estop: bool, reason: str | None) -> None:
-        rec = self.recorder
-        weights = loop.active_weights
-        if weights is not self._weights:
-            old, self._weights = self._weights, weights
-            rec.event("gains", lambda: f"MPC weights changed: {_weights_diff(old, weights)}", t_s=t_s)
-        goal = loop.goal
-        if goal is not self._goal:
-            self._goal = goal
-            if goal.script is None:
-                rec.event("goal", lambda: f"goal stopped; holding {_deg_list(goal.hold_rad)} deg", t_s=t_s)
-            else:
-                rec.event("goal", lambda: f"goal script started ({goal.kind}{', repeating' if goal.repeat else ''}):\n"
-                                          f"{goal.text() or ''}", t_s=t_s)
-        if payload_kg != self._payload:
-            old_kg, self._payload = self._payload, payload_kg
-            rec.event("payload", f"payload {old_kg:g} kg -> {payload_kg:g} kg", t_s=t_s)
-        if estop != self._estop:
-            self._estop = estop
-            if estop:
-                rec.event("estop", f"EMERGENCY STOP engaged ({reason or 'operator'})", t_s=t_s, level="CRITICAL")
-            else:
-                rec.event("estop", "emergency stop cleared", t_s=t_s, level="WARN")
-        controller = loop.controller_now
-        if self._law is not None:
-            law = getattr(controller, "law", None)
-            if law != self._law:
-                rec.event("law", f"adaptive law {self._law} -> {law}", t_s=t_s)
-                self._law = law
-        if self._gains is not None:
-            gains = getattr(controller, "gains", None)
-            if gains is not None and gains is not self._gains:
-                old_gains, self._gains = self._gains, gains
-                rec.event("adaptive_gains", lambda: f"adaptive gains changed: {_model_diff(old_gains, gains)}",
-                          t_s=t_s)
-        faults, failures, last = loop.fault_counts()
-        if (faults, failures) != self._counts:
-            old_faults, old_failures = self._counts
-            self._counts = (faults, failures)
-            if faults > old_faults:
-                rec.event("fault", f"controller fault ({faults} in this run): {last}", t_s=t_s, level="ERROR")
-            if failures > old_failures:
-                rec.event("solver", f"solver failures: {failures} in this run (+{failures - old_failures})",
-                          t_s=t_s, level="WARN")
-
-
-def _deg_list(rad: Any) -> str:
-    return ", ".join(f"{v:.2f}" for v in np.rad2deg(np.asarray(rad, dtype=float)))
-
-
-def _weights_text(weights: Any) -> str:
-    try:
-        return json.dumps({k: [round(float(x), 6) for x in v] for k, v in weights.model_dump().items()})
-    except Exception:  # noqa: BLE001
-        return repr(weights)
-
-
-def _model_diff(old: Any, new: Any) -> str:
-    """The fields of two pydantic models that differ, ``name: old -> new``."""
-    try:
-        a, b = old.model_dump(mode="json"), new.model_dump(mode="json")
-    except Exception:  # noqa: BLE001
-        return repr(new)
-    changed = [f"{k}: {json.dumps(a.get(k))} -> {json.dumps(v)}" for k, v in b.items() if a.get(k) != v]
-    return "; ".join(changed) or "(no change)"
-
-
-def _weights_diff(old: Any, new: Any) -> str:
-    return _model_diff(old, new) if old is not None else _weights_text(new)
+    def _log_events(self, loop) -> None:
+        """Log the events the loop published since the last row (:mod:`console.loop.events`);
+        their text is formatted in the writer thread."""
+        for event in loop.events.since(self._seen):
+            self.recorder.event(event.kind, event.text, t_s=event.t_s, level=event.level)
+            self._seen = event.seq
 
 
 def _goal_text(goal: Any) -> str:
     if goal is None:
         return "none"
     if goal.script is None:
-        return f"hold {_deg_list(goal.hold_rad)} deg"
+        return f"hold {deg_list(goal.hold_rad)} deg"
     return f"{goal.kind} script: {goal.text() or ''}"

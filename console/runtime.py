@@ -108,6 +108,7 @@ from console.control import (
 )
 from console.goal import GoalKind, LiveGoal
 from console.loop.clock import Clock, SimClock
+from console.loop.events import EventLog, LoopEvent
 from console.recorder import DEFAULT_RECORDINGS_DIR, LoopFeed, RunRecorder
 from console.safe_names import safe_path, safe_stem
 
@@ -147,6 +148,8 @@ _THETA_HISTORY_S = 60.0
 # How long a caller waits for the loop thread to run its request (the loop takes one at every
 # iteration, about a millisecond plus a controller step).
 _LOOP_CALL_TIMEOUT_S = 5.0
+# The newest events a snapshot carries (a viewer reads them every refresh, at 10 Hz).
+_SNAPSHOT_EVENTS = 32
 # A fault of the loop thread is logged at most this often (a fault may recur every iteration), s.
 _FAULT_LOG_PERIOD_S = 5.0
 # Names of theta files: letters, digits, '.', '_', '-'; no path separators, no leading dot.
@@ -234,6 +237,7 @@ class Snapshot:
         loop_faults: how many iterations of the loop thread raised since it started.
         scheduler: what the loop thread got from the scheduler ("fifo 50, cpu 1", "nice -10",
             "normal: no permission"); None when it did not ask (a library runtime).
+        events: the loop's newest events (:mod:`console.loop.events`), oldest first.
     """
 
     plant: str
@@ -254,6 +258,7 @@ class Snapshot:
     loop_fault: str | None = None
     loop_faults: int = 0
     scheduler: str | None = None
+    events: tuple[LoopEvent, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -483,6 +488,7 @@ class Runtime:
         # a second; the loop keeps going meanwhile).
         self._switch_lock = threading.Lock()
 
+        self._events = EventLog()  # what the loop carries out, as it does (all this runtime's loops)
         self._sim = self._factory(plant)
         self._keepalive = _keepalive_of(self._sim)
         self._loop = self._new_loop(self._sim, controller)
@@ -645,6 +651,7 @@ class Runtime:
                 loop_fault=self._loop_fault,
                 loop_faults=self._loop_faults,
                 scheduler=self._scheduler,
+                events=self._events.recent(_SNAPSHOT_EVENTS),
             )
 
     def reset_control_stats(self) -> None:
@@ -859,6 +866,8 @@ class Runtime:
                         self._estop_engaged = True
                         self._estop_since_t_s = float(self._latest.t_s)
                         self._estop_reason = reason
+                    self._events.emit(self._estop_since_t_s, "estop", f"EMERGENCY STOP engaged ({reason or 'operator'})",
+                                      level="CRITICAL")
                     self._enter_safe_state(sim, loop)
                     with self._pub_lock:
                         self._estop_latency_s = self._clock() - parked_s
@@ -866,8 +875,10 @@ class Runtime:
                     with self._pub_lock:
                         self._estop_engaged = False
                         self._estop_since_t_s = self._estop_reason = self._estop_latency_s = None
+                        t_s = float(self._latest.t_s)
                     self._estop_u = None
                     loop.release_estop()
+                    self._events.emit(t_s, "estop", "emergency stop cleared", level="WARN")
             except Exception as err:  # noqa: BLE001 - the loop must never die
                 logger.exception("e-stop request failed")
                 future.set_exception(err)
@@ -963,7 +974,10 @@ class Runtime:
             self._sim.set_payload(value)
             payload = float(self._sim.payload_kg)
             with self._pub_lock:
-                self._payload_kg = payload
+                old, self._payload_kg = self._payload_kg, payload
+                t_s = float(self._latest.t_s)
+            if payload != old:
+                self._events.emit(t_s, "payload", f"payload {old:g} kg -> {payload:g} kg")
         logger.info("payload on %s: %.3f kg", self.plant, payload)
         return payload
 
@@ -1272,6 +1286,7 @@ class Runtime:
             rest_input=np.asarray(sim.rest_input(), dtype=float),
             factory=self._controller_factory,
             clock=self._clock,
+            events=self._events,
         )
 
     def _reset_published_locked(self) -> None:
@@ -1490,6 +1505,8 @@ class Runtime:
                         self._estop_engaged = True
                         self._estop_since_t_s = float(self._latest.t_s)
                         self._estop_reason = f"control loop fault: {text}"[:200]
+                    self._events.emit(self._estop_since_t_s, "estop",
+                                      f"EMERGENCY STOP engaged ({self._estop_reason})", level="CRITICAL")
                     self._enter_safe_state(sim, loop)
                 else:
                     self._write_safe_command(sim, now=True)
@@ -1512,8 +1529,10 @@ class Runtime:
                 logger.error("goal script %s at t = %.3f s refused: %s", event.kind, event.t_s, err)
                 continue
             with self._pub_lock:
-                self._payload_kg = float(sim.payload_kg)
+                old, self._payload_kg = self._payload_kg, float(sim.payload_kg)
                 self._last_goal_event = event
+            self._events.emit(event.t_s, "payload", f"payload {old:g} kg -> {self._payload_kg:g} kg "
+                                                    f"(goal script: {event.kind})")
             logger.info("goal script: %s at t = %.3f s (payload %.3f kg)", event.kind, event.t_s, kg)
 
     def _control_tick(

@@ -235,7 +235,7 @@ class _PlantView:
     pressure_plot: viser.GuiUplotHandle | None = None
     step_plot: viser.GuiUplotHandle | None = None
     gain_change_times_s: list[float] = field(default_factory=list)  # sim times, for the plot markers
-    shown_gains: tuple[object, object] | None = None  # (weights, adaptive gains) last seen
+    events_seen: int | None = None  # the loop's last event looked at (None: none yet, this view is new)
     last_t_s: float = -math.inf  # sim time of the last refresh (a reset goes back)
     next_plots_s: float = 0.0  # when the charts are redrawn next (monotonic s)
     rate_samples: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))  # (t_s, Hz)
@@ -1343,7 +1343,7 @@ class Viewer:
         view = self._view
         if view is None or view.serial != snap.plant_serial:
             return
-        self._note_gain_changes(view, snap.measurement.t_s)
+        self._note_gain_changes(view, snap)
         if not view.rate_samples or snap.measurement.t_s > view.rate_samples[-1][0]:  # paused: t stands still
             view.rate_samples.append((snap.measurement.t_s, snap.control.control_rate_hz))
         history = self._runtime.history() if time.monotonic() >= view.next_plots_s else None
@@ -1417,23 +1417,21 @@ class Viewer:
             for client in self._clients():
                 client.add_notification(title, body, auto_close_seconds=6.0, color="red")
 
-    def _note_gain_changes(self, view: _PlantView, t_s: float) -> None:
+    def _note_gain_changes(self, view: _PlantView, snap: Snapshot) -> None:
         """Remember the sim time at which the MPC weights or the adaptive gains changed (from any
-        source: a slider let go, the REST API, a preset), for the angle chart's markers."""
+        source: a slider let go, the REST API, a preset), for the angle chart's markers: the
+        loop's own events say when it swapped them in (:mod:`console.loop.events`)."""
+        t_s = snap.measurement.t_s
         if t_s < view.last_t_s:  # a reset: earlier markers belong to another run
             view.gain_change_times_s.clear()
             view.rate_samples.clear()
             view.scene.clear_trail()
         view.last_t_s = t_s
-        try:
-            adaptive = self._runtime.adaptive_gains if view.adaptation is not None else None
-        except AdaptiveInactiveError:
-            adaptive = None
-        shown = (self._runtime.weights, adaptive)
-        if view.shown_gains is not None and shown != view.shown_gains:
-            view.gain_change_times_s.append(t_s)
+        if view.events_seen is not None:
+            view.gain_change_times_s += [e.t_s for e in snap.events if e.seq > view.events_seen
+                                         and e.kind in ("gains", "adaptive_gains")]
             del view.gain_change_times_s[:-50]
-        view.shown_gains = shown
+        view.events_seen = snap.events[-1].seq if snap.events else (view.events_seen or 0)
 
     def _update_goal_widgets(self, view: _PlantView, widgets: _GoalWidgets, t_s: float) -> None:
         """Show the inputs of the chosen kind, and the goal's status."""
