@@ -60,8 +60,9 @@ from console.ports import free_port
 
 __all__ = ["LoadConfig", "BenchServer", "run_load_bench", "format_load_bench", "DEADLINE_TARGET"]
 
-DEADLINE_TARGET = 0.995
-"""The fraction of deadlines a console under load should meet (at 300 Hz)."""
+DEADLINE_TARGET = 0.999
+"""The fraction of deadlines a console under load should meet (at 300 Hz; its control loop runs in
+a real-time process of its own)."""
 _REQUEST_MIX = ("GET /api/state", "GET /api/gains", "PATCH /api/gains", "GET /api/state", "GET /api/goal")
 _MAX_IN_FLIGHT = 16  # concurrent requests at most (a browser holds about six connections per host)
 _START_TIMEOUT_S = 120.0
@@ -86,7 +87,12 @@ print(json.dumps({"wakes": n, "p50_us": late[n // 2] * 1e6, "p99_us": late[int(n
 
 @dataclass(frozen=True)
 class LoadConfig:
-    """What the load benchmark runs (defaults: the issue's numbers)."""
+    """What the load benchmark runs (defaults: the issue's numbers).
+
+    ``cpu_hogs`` CPU-bound processes (a busy loop each) and, with ``chromium``, Debian's
+    headless Chromium showing the operator page (its embedded 3D view renders through
+    SwiftShader, about a core) run beside the console through the load phase, from
+    ``extra_settle_s`` before it (the page loads and its view starts rendering first)."""
 
     duration_s: float = 60.0
     baseline_s: float = 20.0
@@ -97,6 +103,9 @@ class LoadConfig:
     request_rate_hz: float = 50.0
     viser_clients: int = 1
     warm_up_s: float = 2.0
+    cpu_hogs: int = 0
+    chromium: bool = False
+    extra_settle_s: float = 8.0
 
 
 @dataclass
@@ -136,9 +145,11 @@ class _Sleeper:
 
 
 class BenchServer:
-    """``softarm serve`` in a subprocess on free loopback ports; a context manager."""
+    """``softarm serve`` in a subprocess on free loopback ports (``extra_args``: more of its
+    options, e.g. ``--hardware FILE``); a context manager."""
 
-    def __init__(self, cfg: LoadConfig) -> None:
+    def __init__(self, cfg: LoadConfig, extra_args: tuple[str, ...] = ()) -> None:
+        self._extra_args = tuple(extra_args)
         self.port = free_port()
         self.viser_port = free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
@@ -158,6 +169,7 @@ class BenchServer:
             sys.executable, "-m", "console.cli", "serve", "--plant", self._cfg.plant,
             "--controller", self._cfg.controller, "--host", "127.0.0.1", "--port", str(self.port),
             "--viser-port", str(self.viser_port), "--recordings-dir", self._recordings.name, "--token", self.token,
+            *self._extra_args,
         ]
         self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
         deadline = time.monotonic() + _START_TIMEOUT_S
@@ -176,12 +188,36 @@ class BenchServer:
         raise RuntimeError(f"softarm serve did not answer within {_START_TIMEOUT_S:g} s:\n{self.log_tail()}")
 
     def cpu_s(self) -> float | None:
-        """CPU seconds the server process has used so far (Linux: /proc; None elsewhere)."""
-        try:
-            fields = Path(f"/proc/{self._proc.pid}/stat").read_text().rsplit(")", 1)[1].split()  # type: ignore[union-attr]
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, ValueError, IndexError, AttributeError):
+        """CPU seconds the console's processes (the UI process and its loop process) have used so
+        far (Linux: /proc; None elsewhere)."""
+        if self._proc is None:
             return None
+        total = 0.0
+        for pid in (self._proc.pid, *self.children()):
+            cpu = _cpu_s(pid)
+            if cpu is None:
+                return None
+            total += cpu
+        return total
+
+    def loop_cpu_s(self) -> float | None:
+        """CPU seconds of the loop process alone (None without /proc, or before it runs)."""
+        children = self.children()
+        return _cpu_s(children[0]) if children else None
+
+    def children(self) -> list[int]:
+        """The server process's children: its loop process."""
+        if self._proc is None:
+            return []
+        try:
+            return [int(p) for p in Path(f"/proc/{self._proc.pid}/task/{self._proc.pid}/children").read_text().split()]
+        except (OSError, ValueError):
+            return []
+
+    @property
+    def operator_url(self) -> str:
+        """The operator page's URL with the token, as softarm serve prints it for a token it made."""
+        return f"{self.base_url}/?token={self.token}"
 
     def log_tail(self, lines: int = 30) -> str:
         self._log.flush()
@@ -199,6 +235,58 @@ class BenchServer:
         self._log.close()
         Path(self._log.name).unlink(missing_ok=True)
         self._recordings.cleanup()
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+"""Debian's Chromium (``make test`` installs it)."""
+_CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run", "--window-size=1400,900")
+
+
+class _ExtraLoads:
+    """The load phase's extra loads (:class:`LoadConfig`): busy loops and a rendering browser."""
+
+    def __init__(self, cfg: LoadConfig, url: str) -> None:
+        self._cfg = cfg
+        self._url = url
+        self._procs: list[subprocess.Popen] = []
+        self._profile: tempfile.TemporaryDirectory | None = None
+
+    def __enter__(self) -> _ExtraLoads:
+        for _ in range(self._cfg.cpu_hogs):
+            self._procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"]))
+        if self._cfg.chromium:
+            if not CHROMIUM.exists():
+                raise RuntimeError(f"--chromium needs Debian's Chromium at {CHROMIUM} (`make chromium`)")
+            self._profile = tempfile.TemporaryDirectory(prefix="softarm-bench-chromium-")
+            self._procs.append(subprocess.Popen(
+                [str(CHROMIUM), *_CHROMIUM_ARGS, f"--user-data-dir={self._profile.name}", self._url],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        if self._procs:
+            time.sleep(self._cfg.extra_settle_s)  # the page loads, its 3D view starts rendering
+            dead = [p.args for p in self._procs if p.poll() is not None]
+            if dead:
+                raise RuntimeError(f"an extra load exited at once: {dead[0]}")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for proc in self._procs:
+            proc.terminate()
+        for proc in self._procs:
+            try:
+                proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        if self._profile is not None:
+            self._profile.cleanup()
 
 
 def _get_loop(client: httpx.Client, histograms: bool = False) -> dict[str, Any]:
@@ -435,9 +523,10 @@ def run_load_bench(
         idle = _phase_stats(start, _get_loop(client, histograms=True), (cpu0, server.cpu_s()))
         idle["reference_sleeper"] = sleeper.result()
         # load
-        progress = on_phase("load", cfg.duration_s) if on_phase else None
-        sleeper = _Sleeper(cfg.duration_s + _CONNECT_S, 1.0 / start["rate_hz"])
-        load = asyncio.run(_run_load(server, cfg, progress))
+        with _ExtraLoads(cfg, server.operator_url):
+            progress = on_phase("load", cfg.duration_s) if on_phase else None
+            sleeper = _Sleeper(cfg.duration_s + _CONNECT_S, 1.0 / start["rate_hz"])
+            load = asyncio.run(_run_load(server, cfg, progress))
         end = load.end
         loaded = _phase_stats(load.reset, end, (load.cpu_start_s, load.cpu_end_s))
         loaded["reference_sleeper"] = sleeper.result()
@@ -528,7 +617,8 @@ def format_load_bench(doc: dict[str, Any]) -> str:
     rows += [
         ("physics loop, Hz / overruns", f"{idle['loop_rate_hz']:.0f} / {idle['overruns']}",
          f"{load['loop_rate_hz']:.0f} / {load['overruns']}", ""),
-        ("server process CPU, % of one core", _fmt(idle["server_cpu_pct"], ".0f"), _fmt(load["server_cpu_pct"], ".0f"),
+        ("server process CPU (UI + loop processes), % of one core", _fmt(idle["server_cpu_pct"], ".0f"),
+         _fmt(load["server_cpu_pct"], ".0f"),
          _fmt(_ratio(load["server_cpu_pct"], idle["server_cpu_pct"]), ".2f")),
         ("machine load average (1 min, %d CPUs)" % (doc["machine"]["cpus"] or 0),
          _fmt(idle["load_average_1min"], ".2f"), _fmt(load["load_average_1min"], ".2f"), ""),
@@ -547,7 +637,9 @@ def format_load_bench(doc: dict[str, Any]) -> str:
     w2 = max(len(r[2]) for r in rows + [("", "", f"load ({cfg['duration_s']:g} s)", "")])
     head = (f"{cfg['plant']} under {cfg['controller']}, served by `softarm serve` (subprocess, viser on); load: "
             f"{cfg['clients']} telemetry clients at {cfg['ws_rate_hz']:g} Hz, {cfg['viser_clients']} viser client, "
-            f"{cfg['request_rate_hz']:g} API requests/s")
+            f"{cfg['request_rate_hz']:g} API requests/s"
+            + (f", {cfg['cpu_hogs']} CPU-bound process{'es' if cfg['cpu_hogs'] > 1 else ''}" if cfg["cpu_hogs"] else "")
+            + (", Chromium showing the operator page" if cfg["chromium"] else ""))
     lines = [head, "",
              f"{'':<{w0}}  {'idle (%g s)' % cfg['baseline_s']:>{w1}}  {'load (%g s)' % cfg['duration_s']:>{w2}}  load/idle"]
     lines += [f"{a:<{w0}}  {b:>{w1}}  {c:>{w2}}  {d}" for a, b, c, d in rows]

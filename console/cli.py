@@ -9,9 +9,10 @@ arguments and a handler)::
                   [--recordings-dir DIR] [--no-record] [-v]
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
-    softarm bench --load [--duration 60] [--baseline-s 20] [--json FILE]
+    softarm bench --load [--duration 60] [--baseline-s 20] [--cpu-hogs N] [--chromium] [--json FILE]
     softarm bench --bridge [--plant king-louie] [--controller ct-mpc] [--duration 20] [--json FILE]
     softarm bench --estop [--readers 60] [--tries 20] [--json FILE]
+    softarm bench --soak [--plant grub] [--duration 600] [--cpu-hogs N] [--chromium] [--json FILE]
     softarm recordings list [DIR]          (default DIR: recordings/)
     softarm recordings show FILE [--json]
     softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
@@ -252,7 +253,8 @@ def load_bench_config(args: argparse.Namespace):
     """`softarm bench --load`'s LoadConfig from the command line (60 s under load by default)."""
     from console.bench_load import LoadConfig
 
-    return LoadConfig(duration_s=60.0 if args.duration is None else args.duration, baseline_s=args.baseline_s)
+    return LoadConfig(duration_s=60.0 if args.duration is None else args.duration, baseline_s=args.baseline_s,
+                      cpu_hogs=args.cpu_hogs, chromium=args.chromium)
 
 
 def _cmd_bench_load(args: argparse.Namespace) -> int:
@@ -355,15 +357,46 @@ def _cmd_bench_estop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_soak(args: argparse.Namespace) -> int:
+    """Minutes through the emulator under load: watchdog latches, topic gaps, the robot killed."""
+    import json
+
+    from console.bench_soak import SoakConfig, format_soak_bench, run_soak_bench
+
+    cfg = SoakConfig(plant=args.plant or "grub", controller=args.controller or "ct-mpc",
+                     duration_s=600.0 if args.duration is None else args.duration,
+                     cpu_hogs=args.cpu_hogs, chromium=args.chromium)
+    last = [-60.0]
+
+    def progress(elapsed_s: float, seen: dict) -> None:
+        if elapsed_s - last[0] >= 60.0:
+            last[0] = elapsed_s
+            print(f"  {elapsed_s:5.0f} s: {seen['latches']} latches so far", file=sys.stderr, flush=True)
+
+    try:
+        doc = run_soak_bench(cfg, progress)
+    except (RuntimeError, OSError) as err:
+        print(f"softarm bench --soak: {err}", file=sys.stderr)
+        return 1
+    print(format_soak_bench(doc))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=2)
+        print(f"\nwrote {args.json}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     """Controller step times and simulator speed, side by side in one run."""
     from pathlib import Path
 
-    if sum((args.load, args.bridge, args.estop)) > 1:
-        print("softarm bench: --load, --bridge and --estop are separate benchmarks; pick one", file=sys.stderr)
+    if sum((args.load, args.bridge, args.estop, args.soak)) > 1:
+        print("softarm bench: --load, --bridge, --estop and --soak are separate benchmarks; pick one", file=sys.stderr)
         return 2
     if args.estop:
         return _cmd_bench_estop(args)
+    if args.soak:
+        return _cmd_bench_soak(args)
     if args.load:
         return _cmd_bench_load(args)
     if args.bridge:
@@ -411,9 +444,18 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
         help="instead: run `softarm serve` and time POST /api/estop with --readers reads in flight, beside a "
         "read from the worker pool (console.bench_estop)",
     )
+    p.add_argument("--cpu-hogs", type=int, default=0, metavar="N",
+                   help="--load: N CPU-bound processes beside the console through the load phase (default: 0)")
+    p.add_argument("--chromium", action="store_true",
+                   help="--load: Debian's headless Chromium showing the operator page (its 3D view) through the load phase")
+    p.add_argument(
+        "--soak", action="store_true",
+        help="instead: `softarm serve --hardware` on the emulator (a shipped hardware file) for --duration (600 s) "
+        "beside --cpu-hogs/--chromium: watchdog latches, topic gaps, then the robot killed (console.bench_soak)",
+    )
     p.add_argument("--readers", type=int, default=60, help="--estop: reads kept in flight (default: %(default)s)")
     p.add_argument("--tries", type=int, default=20, help="--estop: e-stops timed (default: %(default)s)")
-    p.add_argument("--plant", choices=PLANT_CHOICES, help="--bridge: the robot (king-louie)")
+    p.add_argument("--plant", choices=PLANT_CHOICES, help="--bridge: the robot (king-louie); --soak: (grub)")
     p.add_argument("--controller", help="--bridge: the control mode (ct-mpc)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="--load: seconds under load (60); --bridge: seconds per phase (20)")

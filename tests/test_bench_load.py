@@ -88,7 +88,7 @@ def test_the_table_names_every_row_and_the_verdict(bench) -> None:
                   "server process CPU", "machine load average", "reference sleeper", "API requests/s", "API latency", "API errors",
                   "WS frames/s per client", "viser messages/s", "idle (2 s)", "load (3 s)", "load/idle"):
         assert label in table, label
-    assert "the 99.5 % target" in table
+    assert "the 99.9 % target" in table
 
 
 def test_the_cli_defaults_are_the_issues_numbers() -> None:
@@ -98,3 +98,18 @@ def test_the_cli_defaults_are_the_issues_numbers() -> None:
     cfg = LoadConfig()
     assert (cfg.clients, cfg.ws_rate_hz, cfg.request_rate_hz, cfg.plant, cfg.controller) == (
         3, 30.0, 50.0, "king-louie", "ct-mpc")
+
+
+def test_the_extra_loads_run_through_the_load_phase_and_are_gone_after() -> None:
+    """--cpu-hogs and --chromium: the processes run while the phase does, none is left after."""
+    from console.bench_load import _ExtraLoads
+
+    cfg = LoadConfig(cpu_hogs=2, chromium=True, extra_settle_s=0.5)
+    with _ExtraLoads(cfg, "about:blank") as loads:
+        procs = list(loads._procs)  # noqa: SLF001
+        assert len(procs) == 3 and all(p.poll() is None for p in procs)
+        assert any("chromium" in str(p.args[0]) for p in procs)
+    assert all(p.poll() is not None for p in procs)
+    args = build_parser().parse_args(["bench", "--load", "--cpu-hogs", "1", "--chromium"])
+    resolved = load_bench_config(args)
+    assert (resolved.cpu_hogs, resolved.chromium) == (1, True)

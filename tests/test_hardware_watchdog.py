@@ -397,3 +397,20 @@ def test_the_pressure_band_covers_its_window_and_the_value_before_it():
     band.clear()
     band.add(5.0, np.array([1.0, 2.0]))
     np.testing.assert_allclose(band.bounds()[0], [1.0, 2.0])
+
+
+def test_the_longest_gap_between_messages_is_kept_from_the_rearm_on():
+    """What a topic's stale limit is held against (the soak benchmark reports it): the start-up's
+    gaps are forgotten at the rearm, a later stall is kept, shorter gaps do not lower it."""
+    clock = Clock()
+    dog = _dog(clock)
+    clock.tick(0.5)  # the topics come up slowly
+    _feed(dog, clock, 5)
+    dog.rearm(clock())
+    _feed(dog, clock, 10, dt=0.005)
+    assert dog.topic_status(clock())[POSE]["max_gap_ms"] == pytest.approx(5.0)
+    _feed(dog, clock, 1, dt=0.032)  # one stall, within stale_s
+    _feed(dog, clock, 10, dt=0.005)
+    status = dog.topic_status(clock())
+    assert status[POSE]["max_gap_ms"] == pytest.approx(32.0) and status[PRESS]["max_gap_ms"] == pytest.approx(32.0)
+    assert not dog.check(clock())

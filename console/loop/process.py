@@ -206,6 +206,10 @@ def _build_runtime(cfg: LoopConfig) -> tuple[Any, Any]:
     factory = (lambda _name: hardware) if hardware is not None else None
     runtime = Runtime(plant, controller=cfg.controller, seed=cfg.seed, recordings_dir=Path(cfg.recordings_dir),
                       record=cfg.record, plant_factory=factory, realtime=cfg.realtime)
+    if cfg.realtime:  # after the warm-up (seconds of compiling), before any thread starts: they inherit it
+        from console.loop.realtime import raise_helpers
+
+        raise_helpers()
     if hardware is not None:
         hardware.connect()  # a clear HardwareError, never a half-connected robot
     runtime.start()

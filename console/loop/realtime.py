@@ -20,12 +20,15 @@ from __future__ import annotations
 import logging
 import os
 
-__all__ = ["FIFO_PRIORITY", "NICE_LEVEL", "make_realtime", "loop_cpu"]
+__all__ = ["FIFO_PRIORITY", "HELPER_PRIORITY", "NICE_LEVEL", "make_realtime", "raise_helpers", "loop_cpu"]
 
 logger = logging.getLogger(__name__)
 
 FIFO_PRIORITY = 50
 """The SCHED_FIFO priority asked for (1..99; the middle, as ros2_control's examples use)."""
+HELPER_PRIORITY = 40
+"""The SCHED_FIFO priority of the loop process's other threads (the robot's bridge, the requests,
+the board, the recorder), below the loop thread's: see :func:`raise_helpers`."""
 NICE_LEVEL = -10
 """The nice level asked for when SCHED_FIFO is refused."""
 
@@ -39,17 +42,41 @@ def loop_cpu() -> int | None:
     return allowed[-1] if len(allowed) >= 2 else None
 
 
-def make_realtime(*, fifo: bool = True, pin: bool = True) -> str:
-    """Give the calling thread the best scheduling the machine allows; returns what it got."""
+def raise_helpers() -> str | None:
+    """Give the calling thread (the loop process's main thread, before it starts any other)
+    SCHED_FIFO at :data:`HELPER_PRIORITY`, which every thread it starts inherits; returns
+    what it got, or None when refused.
+
+    Why: the loop thread must take the interpreter lock from whichever thread of its
+    process holds it. Were that thread of normal priority, on a CPU shared with a busy
+    browser or a CPU-bound job, it would run slowly while holding the lock and the
+    real-time loop would wait behind it (a priority inversion). Measured through the
+    emulator with a CPU hog and Chromium beside the console: 85 % of deadlines met with
+    only the loop thread real-time."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HELPER_PRIORITY))
+        return f"fifo {HELPER_PRIORITY}"
+    except (PermissionError, OSError):
+        return None
+
+
+def make_realtime(*, fifo: bool = True, pin: bool = True, priority: int = FIFO_PRIORITY) -> str:
+    """Give the calling thread the best scheduling the machine allows; returns what it got
+    (with the SCHED_FIFO priority the process's other threads run at, when they do)."""
+    helpers = _fifo_priority()
     policy = "normal"
     if fifo and hasattr(os, "SCHED_FIFO"):
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
-            policy = f"fifo {FIFO_PRIORITY}"
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            policy = f"fifo {priority}"
         except (PermissionError, OSError) as err:
             logger.info("SCHED_FIFO refused (%s); trying nice %d", err, NICE_LEVEL)
     if policy == "normal":
         try:
+            if hasattr(os, "SCHED_OTHER"):  # out of an inherited SCHED_FIFO it could not keep
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             current = os.getpriority(os.PRIO_PROCESS, 0)
             if current > NICE_LEVEL:
                 os.setpriority(os.PRIO_PROCESS, 0, NICE_LEVEL)  # on Linux, PRIO_PROCESS 0: this thread
@@ -63,5 +90,17 @@ def make_realtime(*, fifo: bool = True, pin: bool = True) -> str:
             policy += f", cpu {cpu}"
         except OSError:
             pass
+    if helpers is not None:
+        policy += f"; its process's other threads fifo {helpers}"
     logger.info("control loop thread scheduling: %s", policy)
     return policy
+
+
+def _fifo_priority() -> int | None:
+    """The calling thread's SCHED_FIFO priority, None when it is not SCHED_FIFO."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            return os.sched_getparam(0).sched_priority
+    except (AttributeError, OSError):
+        pass
+    return None

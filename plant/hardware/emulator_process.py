@@ -155,6 +155,11 @@ class EmulatorProcess:
         return self
 
     @property
+    def pid(self) -> int | None:
+        """The emulator process's pid (None before :meth:`start`)."""
+        return None if self._process is None else self._process.pid
+
+    @property
     def url(self) -> str:
         return f"ws://127.0.0.1:{self.port}"
 

@@ -154,6 +154,7 @@ class _Topic:
     nan: bool = False
     last_finite: bool = True
     count: int = 0
+    max_gap_s: float = 0.0  # the longest wait between two messages since the start (what stale_s is held against)
     recv_times: collections.deque = field(default_factory=collections.deque)  # the last _RATE_WINDOW_S
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_LATENCY_SAMPLES))
 
@@ -253,6 +254,8 @@ class Watchdog:
         one by one are not faults)."""
         self._latched = []
         self._latched_at_s = None
+        for t in self._topics.values():
+            t.max_gap_s = 0.0  # the topics' start-up is not their steady state
         self.reset(now_s)
 
     # -- feeding ----------------------------------------------------------------------
@@ -284,6 +287,8 @@ class Watchdog:
                 t.changed_s = recv_s  # more than round-off: the arm (or the sensor noise) moves
         t.last_values = v
         t.last_finite = finite
+        if t.last_recv_s is not None:
+            t.max_gap_s = max(t.max_gap_s, recv_s - t.last_recv_s)
         t.last_recv_s = recv_s
 
     def joint_angles(self, t_s: float, q: np.ndarray) -> None:
@@ -531,8 +536,9 @@ class Watchdog:
 
     # -- reporting --------------------------------------------------------------------
     def topic_status(self, now_s: float) -> dict[str, dict]:
-        """Per topic: messages, rate over the last second, age, latency (receive minus
-        stamp: p50 / max over the last samples, ms; None without stamps)."""
+        """Per topic: messages, rate over the last second, age, the longest gap between two
+        messages since the start, latency (receive minus stamp: p50 / max over the last
+        samples, ms; None without stamps)."""
         out = {}
         for t in self._topics.values():
             lat = np.asarray(t.latencies, dtype=float)
@@ -540,6 +546,7 @@ class Watchdog:
                 "messages": t.count,
                 "rate_hz": round(t.rate_hz(now_s), 1),
                 "age_ms": None if t.last_recv_s is None else round(t.age_s(now_s) * 1e3, 2),
+                "max_gap_ms": round(t.max_gap_s * 1e3, 2),
                 "latency_ms": None if lat.size == 0 else {
                     "p50": round(float(np.median(lat)) * 1e3, 2), "max": round(float(lat.max()) * 1e3, 2),
                 },
