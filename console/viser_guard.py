@@ -273,7 +273,8 @@ def _websockets_server(port: int) -> websockets.asyncio.server.Server:
     """The websockets server listening on ``port``: viser keeps it only in a local variable
     of its server thread, so it is found among the live objects (once, at start)."""
     for obj in gc.get_objects():
-        if isinstance(obj, websockets.asyncio.server.Server):
+        # type(), not isinstance(): isinstance() dereferences a dead weak proxy, which raises
+        if type(obj) is websockets.asyncio.server.Server:
             try:
                 sockets = obj.sockets
             except (AttributeError, RuntimeError):

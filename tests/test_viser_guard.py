@@ -216,3 +216,23 @@ def test_viser_is_pinned_to_the_release_the_guard_was_written_for() -> None:
     assert pins == [f"viser=={VISER_VERSION}"]
     assert viser.__version__ == VISER_VERSION
 
+
+
+def test_a_dead_weak_proxy_among_the_live_objects_does_not_stop_the_guard(tmp_path) -> None:
+    """The guard finds viser's server among the live objects; a weak proxy whose object is gone
+    (isinstance() on it raises ReferenceError) is one of them now and then (CI met one)."""
+    import gc
+    import weakref
+
+    class Thing:
+        pass
+
+    with SimRuntime("grub", controller="open-loop", warm_up=False, theta_dir=tmp_path) as rt:
+        viewer = Viewer(rt, port=free_port(), presets=PresetStore(tmp_path / "presets"))
+        thing = Thing()
+        dead = [weakref.proxy(thing)]  # young, as viser's server will be: listed before it
+        del thing
+        assert any(type(o) is weakref.ProxyType for o in gc.get_objects())
+        viewer.start()
+        viewer.stop()
+    assert dead
