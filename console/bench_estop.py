@@ -8,7 +8,8 @@ own process, free loopback ports, a token), puts ``readers`` reads in flight at 
 the control loop has taken the stop) and releases it again. Beside each e-stop, under the
 same load, it times ``GET /api/estop``, which runs in the server's worker pool as every
 sync route does: the ratio of the two is what the e-stop would cost if it waited behind
-the reads. Reported: median and worst of both, and whether every answer said "engaged".
+the reads. Reported: median and worst of both, how long the loop process took to take each
+stop once it got it (the answer's ``latency_ms``), and whether every answer said "engaged".
 """
 
 from __future__ import annotations
@@ -69,14 +70,17 @@ async def _measure(server: BenchServer, cfg: EStopBenchConfig) -> dict[str, Any]
                 k += 1
 
         readers = [asyncio.create_task(reader(i)) for i in range(cfg.readers)]
-        estop_s, pooled_s, engaged = [], [], 0
+        estop_s, taken_s, pooled_s, engaged = [], [], [], 0
         try:
             await asyncio.sleep(cfg.settle_s)
             for _ in range(cfg.tries):
                 t0 = time.perf_counter()
                 answer = await client.post("/api/estop", json={"reason": "bench"})
                 estop_s.append(time.perf_counter() - t0)
-                engaged += answer.status_code == 200 and answer.json().get("engaged") is True
+                body = answer.json() if answer.status_code == 200 else {}
+                engaged += body.get("engaged") is True
+                if body.get("latency_ms") is not None:
+                    taken_s.append(body["latency_ms"] / 1e3)
                 t0 = time.perf_counter()
                 await client.get("/api/estop")
                 pooled_s.append(time.perf_counter() - t0)
@@ -88,6 +92,7 @@ async def _measure(server: BenchServer, cfg: EStopBenchConfig) -> dict[str, Any]
     estop, pooled = _spread_ms(estop_s), _spread_ms(pooled_s)
     return {
         "estop": estop, "pooled_read": pooled, "engaged_answers": engaged, "reads_completed": reads[0],
+        "taken_by_the_loop": _spread_ms(taken_s) if taken_s else None,
         "ratio_median": pooled["median_ms"] / estop["median_ms"] if estop["median_ms"] > 0 else None,
     }
 
@@ -108,6 +113,11 @@ def format_estop_bench(doc: dict[str, Any]) -> str:
         f"REST e-stop with {c['readers']} reads in flight ({c['plant']}, {c['controller']}, {c['tries']} tries)",
         f"{'':28} {'median':>9} {'worst':>9}",
         f"{'POST /api/estop (answered)':28} {e['median_ms']:7.1f} ms {e['worst_ms']:7.1f} ms",
+    ]
+    taken = doc.get("taken_by_the_loop")
+    if taken is not None:  # the request's wait in the loop process, from its arrival there
+        lines.append(f"{'  of which the loop took':28} {taken['median_ms']:7.2f} ms {taken['worst_ms']:7.2f} ms")
+    lines += [
         f"{'GET /api/estop (worker pool)':28} {p['median_ms']:7.1f} ms {p['worst_ms']:7.1f} ms",
         f"pooled / e-stop (median): {doc['ratio_median']:.1f}x; engaged answers {doc['engaged_answers']}/{c['tries']}; "
         f"{doc['reads_completed']} reads completed meanwhile",
