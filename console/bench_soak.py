@@ -13,8 +13,10 @@ and checks what the operator must see: the safe state latched, the console still
 answering, and a clear refused while the robot is gone.
 
 The emulator stands in for a robot whose sensors and valves run on their own boards: it
-is given a higher priority than the loads (nice -5, when the machine allows), so that a
-stall of the emulator's own publishing under the loads is not taken for the console's.
+runs SCHED_FIFO 30 (below the console's loop process, above the loads; nice -5 when
+that is refused), so that its own publishing is not starved by the loads or by the
+console's real-time loop process on the same two cores, and a latch means the console's
+side fell behind, not the stand-in's.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from console.bench_load import BenchServer, LoadConfig, _ExtraLoads
 __all__ = ["SoakConfig", "run_soak_bench", "format_soak_bench"]
 
 _EMULATOR_NICE = -5
+_EMULATOR_FIFO = 30
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,14 @@ def _hardware_file(plant: str, port: int, folder: Path) -> Path:
     return path
 
 
-def _renice(pid: int) -> str:
+def _raise_emulator(pid: int) -> str:
+    """SCHED_FIFO for every thread of the emulator's process (else nice); what it got."""
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(_EMULATOR_FIFO))
+        return f"fifo {_EMULATOR_FIFO}"
+    except (PermissionError, OSError, AttributeError):
+        pass
     try:
         os.setpriority(os.PRIO_PROCESS, pid, _EMULATOR_NICE)
         return f"nice {_EMULATOR_NICE}"
@@ -91,7 +101,7 @@ def run_soak_bench(cfg: SoakConfig, on_progress: Callable[[float, dict], None] |
     latches: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="softarm-soak-") as tmp, \
             EmulatorProcess(cfg.plant, config) as emulator:
-        emulator_priority = _renice(emulator.pid)
+        emulator_priority = _raise_emulator(emulator.pid)
         hardware = _hardware_file(cfg.plant, emulator.port, Path(tmp))
         load_cfg = LoadConfig(plant=cfg.plant, controller=cfg.controller, cpu_hogs=cfg.cpu_hogs, chromium=cfg.chromium)
         with BenchServer(load_cfg, extra_args=("--hardware", str(hardware))) as server, \
@@ -101,30 +111,38 @@ def run_soak_bench(cfg: SoakConfig, on_progress: Callable[[float, dict], None] |
                                                  "joints": list(range(1, n + 1))})
             goal.raise_for_status()
             with _ExtraLoads(load_cfg, server.operator_url):
+                _clear_start_up(client)
                 client.post("/api/loop/reset")
+                events = client.get("/api/hardware").json()["fault_events"]
                 gaps: dict[str, float] = {}
                 start = time.monotonic()
                 while (elapsed := time.monotonic() - start) < cfg.duration_s:
                     status = client.get("/api/hardware").json()
                     for name, topic in status["topics"].items():
                         gaps[name] = max(gaps.get(name, 0.0), topic.get("max_gap_ms") or 0.0)
+                    if status["fault_events"] > events:  # a new latch (or several) since the last poll
+                        latches.append({"t_s": round(elapsed, 2), "reason": status["reason"],
+                                        "count": status["fault_events"] - events})
+                        events = status["fault_events"]
                     if status["fault"]:
-                        latches.append({"t_s": round(elapsed, 2), "reason": status["reason"]})
-                        client.post("/api/hardware/clear")  # counted; the next latch counts too
+                        client.post("/api/hardware/clear")  # refused while its cause persists; tried again
                     if on_progress is not None:
-                        on_progress(elapsed, {"latches": len(latches)})
+                        on_progress(elapsed, {"latches": sum(x["count"] for x in latches)})
                     time.sleep(cfg.poll_s)
                 loop = client.get("/api/loop").json()
                 robot = emulator.stats()
+                _clear_start_up(client)  # the kill's latch must be the kill's
             # the robot gone: the watchdog must latch, the console stay up, the clear be refused
+            before = client.get("/api/hardware").json()["fault_events"]
             os.kill(emulator.pid, signal.SIGKILL)
-            after = _after_the_robot_is_gone(client, config.safety.stale_s)
+            after = _after_the_robot_is_gone(client, before, config.safety.stale_s)
     return {
         "config": asdict(cfg),
         "emulator_priority": emulator_priority,
         "stale_s": config.safety.stale_s,
         "heartbeat_timeout_s": config.safety.heartbeat_timeout_s,
         "latches": latches,
+        "latch_count": sum(x["count"] for x in latches),
         "max_gap_ms": gaps,
         "heartbeat_timeouts": robot["heartbeat"]["stale_events"],
         "commands_received": robot["commands"]["received"],
@@ -136,24 +154,37 @@ def run_soak_bench(cfg: SoakConfig, on_progress: Callable[[float, dict], None] |
     }
 
 
-def _after_the_robot_is_gone(client: httpx.Client, stale_s: float) -> dict[str, Any]:
+def _clear_start_up(client: httpx.Client, timeout_s: float = 30.0) -> None:
+    """Clear a latched watchdog (the start-up's, or the loads' starting) before counting."""
+    deadline = time.monotonic() + timeout_s
+    while client.get("/api/hardware").json()["fault"] and time.monotonic() < deadline:
+        client.post("/api/hardware/clear")
+        time.sleep(0.2)
+
+
+def _after_the_robot_is_gone(client: httpx.Client, events_before: int, stale_s: float) -> dict[str, Any]:
+    """Once the robot is killed: a new latch, the console answering, a clear refused (tried
+    well after the data went stale, as an operator would)."""
     deadline = time.monotonic() + 30.0
     status: dict[str, Any] = {}
     while time.monotonic() < deadline:
         status = client.get("/api/hardware").json()
-        if status["fault"]:
+        if status["fault"] and status["fault_events"] > events_before:
             break
         time.sleep(0.05)
+    time.sleep(max(1.0, 10 * stale_s))  # the operator presses Clear a second later
     clear = client.post("/api/hardware/clear")
     health = client.get("/api/health")
+    final = client.get("/api/hardware").json()
     return {
-        "latched": bool(status.get("fault")),
+        "latched": bool(status.get("fault")) and status.get("fault_events", 0) > events_before,
         "reason": status.get("reason"),
-        "safe_state": status.get("safe_state"),
-        "last_command": status.get("commands", {}).get("last"),
+        "safe_state": final.get("safe_state"),
+        "last_command": final.get("commands", {}).get("last"),
         "console_answers": health.status_code == 200,
         "clear_status": clear.status_code,
         "clear_detail": clear.json().get("detail"),
+        "still_latched": bool(final.get("fault")),
     }
 
 
@@ -166,8 +197,8 @@ def format_soak_bench(doc: dict[str, Any]) -> str:
     lines = [
         f"{c['plant']} through the emulator ({doc['emulator_priority']}), {c['controller']}, "
         f"{c['duration_s']:g} s; loads: {loads}; scheduler: {doc['scheduler']}",
-        f"watchdog latches: {len(doc['latches'])}" + "".join(f"\n  at {x['t_s']} s: {x['reason']}"
-                                                            for x in doc["latches"]),
+        f"watchdog latches: {doc['latch_count']}" + "".join(f"\n  at {x['t_s']} s: {x['reason']}"
+                                                           for x in doc["latches"]),
         f"longest gap between two messages (stale_s {1e3 * doc['stale_s']:g} ms): "
         + ", ".join(f"{name} {gap:.1f} ms" for name, gap in sorted(doc["max_gap_ms"].items())),
         f"robot heartbeat timeouts ({1e3 * doc['heartbeat_timeout_s']:g} ms): {doc['heartbeat_timeouts']}; "

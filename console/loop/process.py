@@ -50,13 +50,16 @@ from console.loop.api import CALLS, CHANGES, PROPERTIES, RECORDER_CALLS
 from console.loop.board import BoardWriter
 from console.loop.rpc import RpcClient, RpcServer
 
-__all__ = ["LoopConfig", "LoopProcess", "LoopStartError", "POST_PERIOD_S", "UI_GONE_HOLD_S",
+__all__ = ["LoopConfig", "LoopProcess", "LoopStartError", "POST_PERIOD_S", "UI_GONE_HOLD_S", "LOOP_SWITCH_INTERVAL_S",
            "consoles_of_this_user", "engage_estop_everywhere"]
 
 logger = logging.getLogger(__name__)
 
 POST_PERIOD_S = 0.02
 """How often the loop process posts its snapshot on the board (50 Hz: the 3D view moves at 30)."""
+LOOP_SWITCH_INTERVAL_S = 0.0002
+"""The loop process's GIL switch interval (Python's default is 5 ms, the UI's 1 ms): how long
+the loop thread, woken for a tick, may wait for a thread of its process holding the lock."""
 UI_GONE_HOLD_S = 1.0
 """How long the loop process holds the safe state after the UI process died, before it exits."""
 _REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -221,9 +224,7 @@ def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=os.environ.get("SOFTARM_LOOP_LOG", "WARNING"),
                         format="%(asctime)s %(levelname)s %(name)s (loop process): %(message)s")
-    from console.cli import SWITCH_INTERVAL_S
-
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    sys.setswitchinterval(LOOP_SWITCH_INTERVAL_S)
     cfg = LoopConfig(**json.loads(sys.stdin.readline()))
     folder = _runs_dir() / f"loop-{os.getpid()}"
     folder.mkdir(mode=0o700)
