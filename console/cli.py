@@ -337,30 +337,32 @@ def _cmd_bench_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bench_estop(args: argparse.Namespace) -> int:
-    """The REST e-stop's latency with the API busy (console.bench_estop)."""
+def _bench_report(table: str, doc: dict, json_path: str | None) -> int:
+    """Print a benchmark's table and, with ``--json``, write its results there."""
     import json
 
+    print(table)
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(doc, f, indent=2)
+        print(f"\nwrote {json_path}")
+    return 0
+
+
+def _cmd_bench_estop(args: argparse.Namespace) -> int:
+    """The REST e-stop's latency with the API busy (console.bench_estop)."""
     from console.bench_estop import EStopBenchConfig, format_estop_bench, run_estop_bench
 
     try:
-        cfg = EStopBenchConfig(readers=args.readers, tries=args.tries)
-        doc = run_estop_bench(cfg)
+        doc = run_estop_bench(EStopBenchConfig(readers=args.readers, tries=args.tries))
     except (RuntimeError, ValueError) as err:
         print(f"softarm bench --estop: {err}", file=sys.stderr)
         return 1
-    print(format_estop_bench(doc))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(doc, f, indent=2)
-        print(f"\nwrote {args.json}")
-    return 0
+    return _bench_report(format_estop_bench(doc), doc, args.json)
 
 
 def _cmd_bench_soak(args: argparse.Namespace) -> int:
     """Minutes through the emulator under load: watchdog latches, topic gaps, the robot killed."""
-    import json
-
     from console.bench_soak import SoakConfig, format_soak_bench, run_soak_bench
 
     cfg = SoakConfig(plant=args.plant or "grub", controller=args.controller or "ct-mpc",
@@ -378,12 +380,7 @@ def _cmd_bench_soak(args: argparse.Namespace) -> int:
     except (RuntimeError, OSError) as err:
         print(f"softarm bench --soak: {err}", file=sys.stderr)
         return 1
-    print(format_soak_bench(doc))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(doc, f, indent=2)
-        print(f"\nwrote {args.json}")
-    return 0
+    return _bench_report(format_soak_bench(doc), doc, args.json)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
