@@ -28,10 +28,12 @@ test: install-test chromium
 docs: install-docs
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
-# The screenshots of the docs and the README, taken by the five-minute walk in Chromium
-# (tests/test_browser_walkthrough.py); `make test` writes its own into test-artifacts/.
+# The screenshots of the docs and the README, taken in Chromium by the five-minute walk
+# (tests/test_browser_walkthrough.py) and by the comparison of two recordings
+# (tests/test_browser_recordings.py); `make test` writes its own into test-artifacts/.
 screenshots: install-test chromium
-	SOFTARM_SCREENSHOTS_DIR=docs/images $(BIN)/python -m pytest tests/test_browser_walkthrough.py $(PYTEST_ARGS)
+	SOFTARM_SCREENSHOTS_DIR=docs/images $(BIN)/python -m pytest tests/test_browser_walkthrough.py \
+		tests/test_browser_recordings.py::test_operator_compares_the_thesis_weights_with_tuned_ones $(PYTEST_ARGS)
 
 # The results tables of the docs: run the shipped experiments and write docs/results/*.json
 # (tens of minutes; scripts/results.py --help).

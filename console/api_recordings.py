@@ -19,6 +19,13 @@ subprocess on 127.0.0.1 only (:class:`RerunWebViewer`: two free loopback ports, 
 for the page, one for rerun's gRPC data server) and answers the URL to open. There
 is one viewer at a time: the next open replaces it, and it is stopped with the
 server (and, on Linux, dies with the server's process even when that is killed).
+
+Two recordings side by side (``softarm recordings compare`` for the operator page):
+``GET /api/recordings/compare?a=NAME&b=NAME`` answers their metrics row by row
+(:func:`console.recording.compare_recordings`), and ``POST /api/recordings/compare/open``
+writes both into one comparison file on a shared timeline
+(:func:`console.recording.write_comparison`; in a temporary folder of the server's, never
+in the recordings folder) and opens it in the web viewer as ``open`` does.
 """
 
 from __future__ import annotations
@@ -28,9 +35,11 @@ import concurrent.futures
 import ctypes
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.parse
@@ -38,14 +47,16 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from console.api_common import ErrorResponse
 from console.ports import free_port
 from console.recorder import RECORDING_NAME
-from console.recording import RecordingError, recording_metrics, recording_summary
+from console.recording import (
+    RecordingError, compare_recordings, recording_metrics, recording_summary, write_comparison,
+)
 from console.safe_names import UnsafeNameError, safe_path
 
 __all__ = ["recordings_router", "RerunWebViewer", "RerunViewerError"]
@@ -113,6 +124,12 @@ class CurrentRecording(BaseModel):
     metrics: LiveMetrics | None = Field(
         description="the current run's metrics as of the last flush (<= 0.25 s ago): what the file gives"
     )
+    record_rate: str | None = Field(None, description='what a row is: "control" (per control tick) or "physics" '
+                                                      "(per physics step); null between runs")
+    retention: str | None = Field(None, description="what the retention policy keeps, in words (null: everything)")
+    removed_files: int = Field(0, description="recordings the retention policy removed since the console started")
+    removed_bytes: int = Field(0, description="their size in all, bytes")
+    last_removed: list[str] = Field([], description="the recordings it removed last")
 
 
 class OpenResponse(BaseModel):
@@ -125,6 +142,34 @@ class OpenResponse(BaseModel):
 class DeleteResponse(BaseModel):
     name: str
     deleted: bool
+
+
+_LABEL = Field(None, min_length=1, max_length=24, pattern=r"^[A-Za-z0-9 ._+-]+$",
+               description="what to call it in the viewer's titles (letters, digits, space, ._+-)")
+
+
+class CompareRow(BaseModel):
+    metric: str
+    a: float | int | str | None
+    b: float | int | str | None
+
+
+class CompareResponse(BaseModel):
+    a: str = Field(description="the first recording's name")
+    b: str = Field(description="the second recording's name")
+    rows: list[CompareRow] = Field(description="plant, controller, weights at the start, the step metrics of each "
+                                               "moving link, every joint's RMS tracking error, step times, deadline "
+                                               "misses and event counts; null where a recording has no such number")
+    metrics_errors: dict[str, str | None] = Field(description="why a recording's metrics could not be computed")
+
+
+class CompareOpenRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    a: str = Field(description="the first recording's name")
+    b: str = Field(description="the second recording's name")
+    label_a: str | None = _LABEL
+    label_b: str | None = _LABEL
 
 
 _REFUSED = {422: {"model": ErrorResponse, "description": "not a plain recording name, or a link out of the folder"}}
@@ -179,6 +224,11 @@ class RerunWebViewer:
         # worker thread ends when idle.
         self._spawner = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rerun-viewer")
         atexit.register(self.close)
+
+    @property
+    def path(self) -> Path | None:
+        """The file the viewer serves (None when none runs)."""
+        return self._path
 
     @property
     def pid(self) -> int | None:
@@ -310,6 +360,14 @@ def recordings_router(runtime: Any, viewer: RerunWebViewer | None = None) -> API
     cache = _SummaryCache()
     web_viewer = viewer or RerunWebViewer()
     router.rerun_viewer = web_viewer  # type: ignore[attr-defined]
+    scratch: list[Path] = []
+
+    def compare_dir() -> Path:
+        """The server's own folder for comparison files (made once, removed at exit)."""
+        if not scratch:
+            scratch.append(Path(tempfile.mkdtemp(prefix="softarm-compare-")))
+            atexit.register(shutil.rmtree, scratch[0], ignore_errors=True)
+        return scratch[0]
 
     def folder() -> Path:
         return Path(runtime.recordings_dir)
@@ -398,7 +456,46 @@ def recordings_router(runtime: Any, viewer: RerunWebViewer | None = None) -> API
             controller=status.controller, rows_appended=status.rows_appended, rows_written=status.rows_written,
             rows_dropped=status.rows_dropped, write_errors=status.write_errors, last_error=status.last_error,
             metrics=LiveMetrics(**metrics) if metrics is not None else None,
+            record_rate=status.record_rate, retention=status.retention, removed_files=status.removed_files,
+            removed_bytes=status.removed_bytes, last_removed=list(status.last_removed),
         )
+
+    def pair(a: str, b: str) -> tuple[Path, Path]:
+        pa, pb = resolve(a), resolve(b)
+        if pa.name == pb.name:
+            raise HTTPException(422, "compare two different recordings (a and b name the same file)")
+        return pa, pb
+
+    @router.get("/compare", response_model=CompareResponse, responses={**_REFUSED, **_MISSING})
+    def compare(a: str = Query(description="the first recording's name"),
+                b: str = Query(description="the second recording's name")) -> CompareResponse:
+        """Two recordings' metrics side by side (``softarm recordings compare A B``); the one being
+        written is read as flushed so far."""
+        pa, pb = pair(a, b)
+        try:
+            doc = compare_recordings(pa, pb)
+        except RecordingError as err:
+            raise HTTPException(422, str(err)) from None
+        return CompareResponse(a=pa.name, b=pb.name, rows=[CompareRow(**r) for r in doc["rows"]],
+                               metrics_errors={"a": doc["a"]["metrics_error"], "b": doc["b"]["metrics_error"]})
+
+    @router.post("/compare/open", response_model=OpenResponse, responses={**_REFUSED, **_MISSING, **_NO_VIEWER})
+    def compare_open(body: CompareOpenRequest) -> OpenResponse:
+        """Write both recordings into one comparison file (their starts at t = 0 on a shared timeline,
+        laid out to compare) and open it in rerun's web viewer; it replaces the viewer of a previous
+        open."""
+        pa, pb = pair(body.a, body.b)
+        labels = (body.label_a or "A", body.label_b or "B")
+        out = compare_dir() / f"compare-{pa.stem}--{pb.stem}.rrd"
+        try:
+            write_comparison(pa, pb, out, labels=labels)
+        except RecordingError as err:
+            raise HTTPException(422, str(err)) from None
+        try:
+            url, web_port, grpc_port = web_viewer.open(out)
+        except RerunViewerError as err:
+            raise HTTPException(503, str(err)) from None
+        return OpenResponse(name=out.name, url=url, viewer_port=web_port, grpc_port=grpc_port)
 
     @router.get("/{name}", response_model=RecordingDetail, responses={**_REFUSED, **_MISSING})
     def detail(name: str) -> RecordingDetail:

@@ -6,7 +6,8 @@ arguments and a handler)::
     softarm serve [--plant grub|king-louie|baxter] [--controller ct-mpc|open-loop|...]
                   [--host 127.0.0.1] [--token TOKEN | --no-token] [--allow-host NAME ...]
                   [--port 8000] [--viser-port 8080]
-                  [--recordings-dir DIR] [--no-record] [-v]
+                  [--recordings-dir DIR] [--no-record] [--record-rate control|physics]
+                  [--keep-recordings-gb GB] [--keep-recordings-days DAYS] [-v]
     softarm experiment NAME_OR_FILE [--out DIR] [--set KEY=VALUE ...] [--list]
     softarm bench [--json FILE] [--ticks N] [--quick]
     softarm bench --load [--duration 60] [--baseline-s 20] [--cpu-hogs N] [--chromium] [--json FILE]
@@ -15,6 +16,7 @@ arguments and a handler)::
     softarm bench --soak [--plant grub] [--duration 600] [--cpu-hogs N] [--chromium] [--json FILE]
     softarm recordings list [DIR]          (default DIR: recordings/)
     softarm recordings show FILE [--json]
+    softarm recordings compare A.rrd B.rrd [--labels A,B] [--viewer auto|native|web|none] [--json]
     softarm emulate-hardware --plant grub|king-louie|baxter [--port 9090] [--config FILE.toml]
                   [--seed N] [--max-rate HZ] [--ros-version 1|2] [--stats-every S]
     softarm estop [--reason TEXT]         (engages the e-stop of every console you run)
@@ -64,6 +66,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"softarm serve: {err}", file=sys.stderr, flush=True)
         return 2
 
+    from console.retention import RetentionPolicy
+
+    try:
+        retention = RetentionPolicy.from_options(args.keep_recordings_gb, args.keep_recordings_days)
+    except ValueError as err:
+        print(f"softarm serve: --keep-recordings-gb/--keep-recordings-days: {err}", file=sys.stderr, flush=True)
+        return 2
+
     from console.loop.process import LoopStartError
     from console.serve import PortInUseError, ServeUrls, serve
 
@@ -90,7 +100,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"  3D view:       {urls.viser_url}{' (view-only; the operator page passes the token)' if token else ''}",
               flush=True)
         print(f"  API docs:      {urls.docs_url}", flush=True)
-        print(f"  recordings:    {'off (--no-record)' if args.no_record else args.recordings_dir + '/'}", flush=True)
+        if args.no_record:
+            print("  recordings:    off (--no-record)", flush=True)
+        else:
+            keeps = f"keeps {retention.describe()}" if retention is not None else "keeps every one"
+            print(f"  recordings:    {args.recordings_dir}/ (a row per {'control tick' if args.record_rate == 'control' else 'physics step'}; {keeps})", flush=True)
         print(f"  control loop:  process {runtime.loop_pid}, scheduling {runtime.snapshot().scheduler}", flush=True)
         if token is not None:
             how = ("open the operator page's URL above" if not given
@@ -106,7 +120,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         serve(
             args.plant, controller=args.controller, host=args.host, port=args.port,
             viser_port=args.viser_port, on_ready=on_ready, token=token,
-            recordings_dir=args.recordings_dir, record=not args.no_record, hardware_file=args.hardware,
+            recordings_dir=args.recordings_dir, record=not args.no_record, record_rate=args.record_rate,
+            keep_recordings_gb=args.keep_recordings_gb, keep_recordings_days=args.keep_recordings_days,
+            hardware_file=args.hardware,
             calibration_file=args.calibration, allow_hosts=args.allow_host,
         )
     except PortInUseError as err:
@@ -176,6 +192,20 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         help="where each run's rerun recording goes (default: $SOFTARM_RECORDINGS_DIR or %(default)s)",
     )
     p.add_argument("--no-record", action="store_true", help="do not record the runs")
+    p.add_argument(
+        "--record-rate", choices=("control", "physics"), default="control",
+        help="a recorded row per control tick (control, the default) or per physics step the loop reads "
+        "(physics: the arm between ticks too, about three times the size)",
+    )
+    p.add_argument(
+        "--keep-recordings-gb", type=float, default=None, metavar="GB",
+        help="keep the newest GB gigabytes of live recordings and remove older ones (default: keep all; "
+        "the one being written is never removed, nor experiments and tuning studies)",
+    )
+    p.add_argument(
+        "--keep-recordings-days", type=float, default=None, metavar="DAYS",
+        help="remove live recordings older than DAYS days (default: keep all)",
+    )
     p.add_argument(
         "--hardware", metavar="FILE.toml", default=None,
         help="drive the real robot of this hardware file over rosbridge (plant/hardware/examples/; the plant "
@@ -542,11 +572,88 @@ def _cmd_recordings_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_recordings_compare(args: argparse.Namespace) -> int:
+    """Two recordings' metrics side by side, and both in rerun's viewer on a shared timeline."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from console.recording import RecordingError, compare_recordings, format_comparison, write_comparison
+
+    a, b = Path(args.a), Path(args.b)
+    labels = tuple(args.labels.split(",", 1)) if args.labels else ("A", "B")
+    if len(labels) != 2 or not all(label.strip() for label in labels):
+        print("softarm recordings compare: --labels wants two names: A,B", file=sys.stderr)
+        return 2
+    labels = (labels[0].strip(), labels[1].strip())
+    try:
+        doc = compare_recordings(a, b)
+    except RecordingError as err:
+        print(f"softarm recordings compare: {err}", file=sys.stderr)
+        return 2
+    viewer = args.viewer or ("none" if args.json else "auto")
+    out = Path(args.out) if args.out else None
+    if viewer != "none" or out is not None:
+        out = out or Path(tempfile.gettempdir()) / "softarm-compare" / f"{a.stem}--{b.stem}.rrd"
+        write_comparison(a, b, out, labels=labels, align=args.align)
+    if args.json:
+        print(json.dumps({**doc, "comparison_file": None if out is None else str(out)}, indent=2))
+    else:
+        print(format_comparison(doc, labels))
+        for side in ("a", "b"):
+            if doc[side]["metrics_error"]:
+                print(f"{labels[side == 'b']}: {doc[side]['metrics_error']}")
+        if out is not None:
+            print(f"\nboth in one file (first samples at t = 0: --align {args.align}): {out}")
+    if viewer == "none":
+        return 0
+    return _open_comparison(out, viewer)
+
+
+def _open_comparison(path, viewer: str) -> int:
+    """Open the comparison file in rerun: its native viewer (a window; ``auto`` when there is a
+    display), or its web viewer on 127.0.0.1 until Ctrl-C."""
+    import os
+    import signal
+    import subprocess
+    from pathlib import Path
+
+    from console.api_recordings import RerunViewerError, RerunWebViewer, _rerun_command
+
+    if viewer == "auto":
+        viewer = "native" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform in (
+            "darwin", "win32") else "web"
+    if viewer == "native":
+        try:
+            subprocess.Popen([*_rerun_command(), str(path)], stdin=subprocess.DEVNULL, start_new_session=True)
+        except OSError as err:
+            print(f"softarm recordings compare: cannot start rerun: {err}; open {path} with `rerun`", file=sys.stderr)
+            return 1
+        print(f"opened in rerun's viewer (rerun {path})")
+        return 0
+    web = RerunWebViewer()
+    try:
+        url, _port, _grpc = web.open(Path(path).resolve())
+    except RerunViewerError as err:
+        print(f"softarm recordings compare: {err}", file=sys.stderr)
+        return 1
+    print(f"rerun's web viewer: {url}\nPress Ctrl-C to stop it.", flush=True)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM too: stop the viewer, then exit
+    try:
+        while True:
+            signal.pause()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        web.close()
+    return 0
+
+
 def add_recordings_parser(subparsers: argparse._SubParsersAction) -> None:
-    """``softarm recordings list|show``: review rerun recordings without the server."""
+    """``softarm recordings list|show|compare``: review rerun recordings without the server."""
     p = subparsers.add_parser(
         "recordings",
-        help="list rerun recordings, or show one with its metrics recomputed",
+        help="list rerun recordings, show one with its metrics recomputed, or compare two",
         description="Review the .rrd recordings of runs and experiments without the server.",
     )
     sub = p.add_subparsers(dest="recordings_command", metavar="ACTION", required=True)
@@ -567,6 +674,26 @@ def add_recordings_parser(subparsers: argparse._SubParsersAction) -> None:
     show.add_argument("file", metavar="FILE", help="a .rrd recording")
     show.add_argument("--json", action="store_true", help="print the summary and metrics as JSON")
     show.set_defaults(handler=_cmd_recordings_show)
+    compare = sub.add_parser(
+        "compare", parents=[_common_options()], help="two recordings' metrics side by side, both in rerun",
+        description="Print two recordings' metrics side by side (plant, controller, the weights at the start, "
+        "the step metrics of each moving link, every joint's RMS tracking error, step times, deadline misses, "
+        "events), write both into one .rrd on a shared timeline (each run's first sample at t = 0) laid out to "
+        "compare them, and open it in rerun's viewer. Exit status 2 when a FILE is not a recording.",
+    )
+    compare.add_argument("a", metavar="A.rrd", help="the first recording")
+    compare.add_argument("b", metavar="B.rrd", help="the second recording")
+    compare.add_argument("--labels", metavar="A,B", default=None,
+                         help="what to call them in the table and the viewer (default: A,B)")
+    compare.add_argument("--out", metavar="FILE.rrd", default=None,
+                         help="where the comparison file goes (default: a file in the system's temporary folder)")
+    compare.add_argument("--align", choices=("start", "none"), default="start",
+                         help="start: both runs from t = 0; none: their sim times as recorded (default: %(default)s)")
+    compare.add_argument("--viewer", choices=("auto", "native", "web", "none"), default=None,
+                         help="native: rerun's window; web: rerun's web viewer on 127.0.0.1 until Ctrl-C; auto: "
+                         "native with a display, else web; none: no viewer (default: auto, none with --json)")
+    compare.add_argument("--json", action="store_true", help="print both sides' metrics and the rows as JSON")
+    compare.set_defaults(handler=_cmd_recordings_compare)
 
 
 def _cmd_emulate_hardware(args: argparse.Namespace) -> int:

@@ -52,11 +52,11 @@ the file, as of the last flush.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import datetime as _dt
 import json
 import logging
 import math
-import os
 import re
 import shutil
 import threading
@@ -69,6 +69,31 @@ from typing import Any
 import numpy as np
 
 from console.loop.events import deg_list, weights_text
+from console.recording_layout import (
+    COMMAND,
+    DEADLINE_MISSES,
+    GOAL,
+    INERTIA,
+    META_RUN,
+    OMEGA,
+    P_MINUS,
+    P_PLUS,
+    PAYLOAD,
+    Q_REF,
+    QD,
+    SERIES_BY_ENTITY,
+    STEP_TIME,
+    THETA,
+    TICK_LATENCY,
+    TIMELINE,
+    Q,
+    RecordingContents,
+    Series,
+    event_entity,
+    ghost_transform_entity,
+    transform_entity,
+)
+from console.retention import RetentionPolicy, apply_retention
 
 __all__ = [
     "DEFAULT_RECORDINGS_DIR",
@@ -77,6 +102,7 @@ __all__ = [
     "RecorderStatus",
     "RunRecorder",
     "LoopFeed",
+    "RECORD_RATES",
     "recording_file_name",
 ]
 
@@ -99,6 +125,11 @@ TRANSFORM_RATE_HZ = 30.0
 """Joint transforms for the 3D view, at most this often (sim time)."""
 MIN_FREE_BYTES = 64 * 1024 * 1024
 """Recording stops when the disk has less room than this."""
+RETENTION_PERIOD_S = 60.0
+"""How often (wall time) the writer applies the retention policy during a run (and at each new file)."""
+RECORD_RATES = ("control", "physics")
+"""What a row is: one per control tick (and, without ticks, at the control rate), or one per physics
+step the loop reads (its ticks' rows among them)."""
 _MAX_EVENTS_PER_RUN_PASS = 10_000  # a flood of events (a fault at every tick) is cut here and counted
 
 
@@ -129,6 +160,9 @@ class RunSpec:
         started_wall_s: wall-clock time (``time.time()``) of the start, for the file name.
         previous: "plant/controller" of the run before, for the run's first event.
         extra: more fields for meta/run (e.g. the seed).
+        weights: the MPC weights at the start (a pydantic model; meta/run's ``weights_at_start``,
+            what ``softarm recordings compare`` shows), or None.
+        record_rate: what a row is (:data:`RECORD_RATES`).
     """
 
     plant: str
@@ -145,6 +179,8 @@ class RunSpec:
     started_wall_s: float = 0.0
     previous: str | None = None
     extra: dict = field(default_factory=dict)
+    weights: Any = None
+    record_rate: str = "control"
 
     def meta(self, name: str) -> dict:
         """The meta/run document of this run (what ``softarm recordings show`` prints)."""
@@ -159,8 +195,14 @@ class RunSpec:
             "joint_names": list(self.joint_names),
             "input_names": list(self.input_names),
             "control_rate_hz": self.control_rate_hz,
+            "record_rate": self.record_rate,
             "previous_run": self.previous,
         }
+        if self.weights is not None:
+            try:
+                doc["weights_at_start"] = self.weights.model_dump(mode="json")
+            except Exception:  # noqa: BLE001 - not a pydantic model: left out
+                pass
         if self.adapted_links:
             doc.update(law=self.law, adapted_links=list(self.adapted_links), theta_names=list(self.theta_names))
         doc.update(self.extra)
@@ -188,26 +230,22 @@ class _Layout:
         self.q_ref, self.omega, self.theta, self.inertia = take(n_a), take(n_a), take(n_t), take(n_i)
         self.width = offset
         self.n, self.n_a, self.n_t, self.n_i = n, n_a, n_t, n_i
-        names, inputs = list(spec.joint_names), list(spec.input_names)
-        links = list(spec.adapted_links)
-        deg = np.rad2deg
-        # (entity, slice, series names, conversion): the layout of console.recording
-        self.entities: list[tuple[str, slice, list[str], Callable[[np.ndarray], np.ndarray] | None]] = [
-            ("plant/q_deg", self.q, names, deg),
-            ("plant/qd_deg_s", self.qd, names, deg),
-            ("plant/p_plus_kpa", self.pp, names, None),
-            ("plant/p_minus_kpa", self.pm, names, None),
-            ("plant/payload_kg", self.payload, ["payload"], None),
-            ("goal/q_deg", self.goal, names, deg),
-            ("command/u", self.u, inputs, None),
-            ("controller/step_time_us", self.step, ["step"], None),
-            ("controller/tick_latency_us", self.latency, ["latency"], None),
-            ("adaptive/q_ref_deg", self.q_ref, links, deg),
-            ("adaptive/omega_rad_s2", self.omega, links, None),
-            ("adaptive/theta", self.theta, list(spec.theta_names), None),
-            ("estimator/inertia_kg_m2", self.inertia, ["I"], None),
+        # (series, slice of the row): the layout of console.recording_layout; a series in degrees
+        # is held in rad in the row
+        entities: list[tuple[Series, slice]] = [
+            (Q, self.q), (QD, self.qd), (P_PLUS, self.pp), (P_MINUS, self.pm), (PAYLOAD, self.payload),
+            (GOAL, self.goal), (COMMAND, self.u), (STEP_TIME, self.step), (TICK_LATENCY, self.latency),
+            (Q_REF, self.q_ref), (OMEGA, self.omega), (THETA, self.theta), (INERTIA, self.inertia),
         ]
-        self.entities = [e for e in self.entities if e[1].stop > e[1].start]
+        self.entities = [(series, s) for series, s in entities if s.stop > s.start]
+        period_s = 1.0 / spec.control_rate_hz if spec.control_rate_hz else None
+        # DEADLINE_MISSES: counted by the writer from the latencies and the control period
+        written = {series.entity for series, _s in self.entities} | ({DEADLINE_MISSES.entity} if period_s else set())
+        self.contents = RecordingContents(
+            joint_names=tuple(spec.joint_names), input_names=tuple(spec.input_names), series=frozenset(written),
+            adapted_links=tuple(spec.adapted_links), theta_names=tuple(spec.theta_names),
+            control_period_s=period_s, title=f"{spec.plant}, {spec.controller}",
+        )
 
 
 class _Segment:
@@ -230,7 +268,9 @@ class _Segment:
         self.path: Path | None = None
         self.rows_written = 0
         self.next_transform_t_s = -math.inf
-        self.urdf_joints: list[tuple[int, Any]] = []
+        self.scene: Any = None  # console.recording_scene.RobotScene: the arm and its goal ghost
+        self.ghost_goal: np.ndarray | None = None  # the goal the ghost was posed at last
+        self.deadline_misses = 0
         self.held_events: list[tuple[float | None, str, Any, str]] = []
 
 
@@ -251,6 +291,11 @@ class RecorderStatus:
         write_errors: errors while writing (the first one stops recording).
         last_error: what went wrong last, or None.
         files: the files this recorder wrote, oldest first.
+        retention: the retention policy in words (:class:`console.retention.RetentionPolicy`),
+            None when every recording is kept.
+        removed_files, removed_bytes: recordings the retention policy removed, and their bytes.
+        last_removed: the names of the recordings it removed last (its latest pass that removed any).
+        record_rate: what a row is (:data:`RECORD_RATES`) in the current run, None between runs.
     """
 
     enabled: bool
@@ -266,31 +311,15 @@ class RecorderStatus:
     write_errors: int
     last_error: str | None
     files: tuple[str, ...]
+    retention: str | None = None
+    removed_files: int = 0
+    removed_bytes: int = 0
+    last_removed: tuple[str, ...] = ()
+    record_rate: str | None = None
 
 
 def _as_td64(t_ns: np.ndarray) -> np.ndarray:
     return np.asarray(t_ns, dtype=np.int64).view("timedelta64[ns]")
-
-
-_package_path_set = False
-
-
-def _resolve_packages() -> None:
-    """Let rerun's URDF loader find Baxter's ``package://example-robot-data/...`` meshes
-    (it looks in ``ROS_PACKAGE_PATH``); once per process."""
-    global _package_path_set
-    if _package_path_set:
-        return
-    _package_path_set = True
-    try:
-        from plant.catalog import urdf_package_root
-
-        share = str(urdf_package_root().parent)
-    except Exception:  # noqa: BLE001 - no example-robot-data: Baxter's meshes are left out
-        return
-    current = os.environ.get("ROS_PACKAGE_PATH", "")
-    if share not in current.split(os.pathsep):
-        os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(p for p in (current, share) if p)
 
 
 class RunRecorder:
@@ -301,8 +330,16 @@ class RunRecorder:
         flush_period_s: how often the writer writes and flushes (what a SIGKILL may lose).
         block_rows: rows per preallocated block.
         transform_rate_hz: joint transforms for the 3D view, at most this often.
-        log_urdf: log the arm's URDF (its meshes) at the start of each file.
+        log_urdf: log the arm's URDF (its meshes, compactly, and the goal ghost:
+            :mod:`console.recording_scene`) at the start of each file.
         min_free_bytes: stop recording when the disk has less room than this.
+        retention: what to keep of the live recordings in ``directory``
+            (:class:`console.retention.RetentionPolicy`; None: everything). Applied by the writer
+            when a new file starts and every ``retention_period_s`` after; the files being written
+            are never removed; each removal is logged, counted in :meth:`status` and noted in
+            the current recording (``events/retention``).
+        retention_period_s: how often the policy is applied during a run (wall time).
+        wall_clock: the wall clock retention judges ages by (tests inject theirs).
 
     Call :meth:`start` (the writer thread) and :meth:`close` (ends the run, writes what is
     left, finishes the file). :meth:`append` and :meth:`event` may be called before
@@ -318,6 +355,9 @@ class RunRecorder:
         transform_rate_hz: float = TRANSFORM_RATE_HZ,
         log_urdf: bool = True,
         min_free_bytes: int = MIN_FREE_BYTES,
+        retention: RetentionPolicy | None = None,
+        retention_period_s: float = RETENTION_PERIOD_S,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         if not (flush_period_s > 0.0 and math.isfinite(flush_period_s)):
             raise ValueError(f"flush_period_s must be a positive number of seconds, got {flush_period_s}")
@@ -329,6 +369,10 @@ class RunRecorder:
         self._transform_period_s = 1.0 / transform_rate_hz if transform_rate_hz > 0 else math.inf
         self._log_urdf = bool(log_urdf)
         self._min_free_bytes = int(min_free_bytes)
+        self._retention = retention
+        self._retention_period_s = float(retention_period_s)
+        self._wall_clock = wall_clock
+        self._next_retention_s = -math.inf
 
         self._lock = threading.Lock()  # the loop side: current segment, ended segments, counters
         self._segment: _Segment | None = None
@@ -348,12 +392,15 @@ class RunRecorder:
         self._live: dict[int, tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], int]] = {}
         self._finished_metrics: collections.OrderedDict[str, dict] = collections.OrderedDict()
         self._metrics_cache: tuple[tuple[int, int], dict] | None = None
+        self._removed_files = 0
+        self._removed_bytes = 0
+        self._open_files: set[str] = set()  # the files whose streams are open (never removed)
+        self._last_removed: tuple[str, ...] = ()
 
         self._write_lock = threading.Lock()  # one writer pass at a time (the thread, or flush())
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._urdf_cache: dict[Path, Any] = {}
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -536,6 +583,11 @@ class RunRecorder:
                 write_errors=self._write_errors,
                 last_error=self._last_error,
                 files=tuple(self._files),
+                retention=self._retention.describe() if self._retention is not None else None,
+                removed_files=self._removed_files,
+                removed_bytes=self._removed_bytes,
+                last_removed=self._last_removed,
+                record_rate=spec.record_rate if spec else None,
             )
 
     def live_metrics(self) -> dict | None:
@@ -615,6 +667,11 @@ class RunRecorder:
                     self._fail(s, err)
                     enabled = False
                     self._drop(s, blocks, last)
+            if enabled:
+                try:
+                    self._apply_retention()
+                except Exception:  # noqa: BLE001 - retention is housekeeping: logged, tried again later
+                    logger.exception("retention of %s failed", self._directory)
 
     def _drop(self, seg: _Segment, blocks: list[tuple[np.ndarray, int]], last: bool) -> None:
         with self._lock:
@@ -667,6 +724,8 @@ class RunRecorder:
     def _open(self, seg: _Segment, first_t_s: float) -> None:
         import rerun as rr
 
+        from console.recording_blueprint import recording_blueprint
+
         spec = seg.spec
         self._directory.mkdir(parents=True, exist_ok=True)
         self._check_disk()
@@ -682,69 +741,99 @@ class RunRecorder:
         with self._status_lock:
             self._current = seg
             self._files.append(path.name)
+            self._open_files.add(path.name)
             self._live[seg.seq] = ([], [], [], 0)
-        rec.log("meta/run", rr.TextDocument(json.dumps(spec.meta(path.name), indent=2), media_type="text/markdown"),
+        rec.log(META_RUN, rr.TextDocument(json.dumps(spec.meta(path.name), indent=2), media_type="text/markdown"),
                 static=True)
-        for entity, _s, names, _f in seg.layout.entities:
-            rec.log(entity, rr.SeriesLines(names=names), static=True)
+        contents = seg.layout.contents
+        for series in sorted(contents.series):
+            rec.log(series, rr.SeriesLines(names=SERIES_BY_ENTITY[series].names(contents)), static=True)
         if self._log_urdf and spec.urdf_path is not None:
             self._log_robot(seg, Path(spec.urdf_path))
+        if seg.scene is not None:
+            contents = dataclasses.replace(contents, robot=seg.scene.robot_entity, ghost=seg.scene.has_ghost,
+                                           eye=seg.scene.eye)
+        rec.send_blueprint(recording_blueprint(contents), make_active=True, make_default=True)
+        self._next_retention_s = -math.inf  # a new file: apply the retention policy now
         logger.info("recording %s", path)
 
     def _log_robot(self, seg: _Segment, urdf_path: Path) -> None:
-        """The arm's URDF (rerun's loader: meshes, static joint transforms) and which of its
-        joints the rows move. A URDF rerun cannot load is logged and left out (the series stay)."""
-        from rerun.urdf import UrdfTree
+        """The arm's URDF, compactly, with its goal ghost (:mod:`console.recording_scene`), and
+        which of its joints the rows move. A URDF that cannot be loaded is logged and left out
+        (the series stay)."""
+        from console.recording_scene import robot_scene
 
         try:
-            _resolve_packages()
-            tree = self._urdf_cache.get(urdf_path)
-            if tree is None:
-                tree = self._urdf_cache[urdf_path] = UrdfTree.from_file_path(urdf_path)
-            tree.log_urdf_to_recording(seg.rec)
+            scene = robot_scene(urdf_path, seg.spec.joint_names)
+            scene.log(seg.rec)
         except Exception as err:  # noqa: BLE001 - a 3D view is a nicety, the data are not
             logger.warning("recording %s without the 3D arm: %s cannot be loaded (%s)", seg.path, urdf_path, err)
             return
-        for j, name in enumerate(seg.spec.joint_names):
-            joint = tree.get_joint_by_name(name)
-            if joint is not None and joint.joint_type != "fixed":
-                seg.urdf_joints.append((j, joint))
+        seg.scene = scene
 
     def _send_rows(self, seg: _Segment, data: np.ndarray) -> None:
         import rerun as rr
 
         lay = seg.layout
         t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
-        times = [rr.TimeColumn("time", duration=_as_td64(t_ns))]
+        times = [rr.TimeColumn(TIMELINE, duration=_as_td64(t_ns))]
         sent: dict[str, np.ndarray] = {}
-        for entity, s, _names, convert in lay.entities:
+        for series, s in lay.entities:
             values = data[:, s]
-            values = convert(values) if convert is not None else values
+            values = np.rad2deg(values) if series.degrees else values
             values = np.ascontiguousarray(values, dtype=np.float64)
-            sent[entity] = values
-            seg.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
-        if seg.urdf_joints:
-            t = data[:, 0]
-            pick = []
-            for i, t_i in enumerate(t):
-                if t_i >= seg.next_transform_t_s:
-                    pick.append(i)
-                    seg.next_transform_t_s = t_i + self._transform_period_s - 1e-9
-            if pick:
-                tf_times = [rr.TimeColumn("time", duration=_as_td64(t_ns[pick]))]
-                q = data[pick][:, lay.q]
-                for j, joint in seg.urdf_joints:
-                    columns = joint.compute_transform_columns(q[:, j].tolist(), clamp=False)
-                    seg.rec.send_columns(f"transforms/{joint.name}", indexes=tf_times, columns=columns)
+            sent[series.entity] = values
+            seg.rec.send_columns(series.entity, indexes=times, columns=rr.Scalars.columns(scalars=values))
+        period_s = lay.contents.control_period_s
+        if period_s:  # a deadline miss as console.deadline counts it: written more than a period late
+            missed = np.nan_to_num(data[:, lay.latency][:, 0], nan=0.0) > period_s * 1e6
+            misses = seg.deadline_misses + np.cumsum(missed)
+            seg.deadline_misses = int(misses[-1])
+            seg.rec.send_columns(DEADLINE_MISSES.entity, indexes=times,
+                                 columns=rr.Scalars.columns(scalars=misses.astype(np.float64)))
+        if seg.scene is not None:
+            self._send_transforms(seg, data, t_ns)
         with self._status_lock:
             self._rows_written += len(t_ns)
             seg.rows_written += len(t_ns)
             t_parts, q_parts, g_parts, rows = self._live.get(seg.seq, ([], [], [], 0))
             if rows < MAX_LIVE_ROWS:
                 t_parts.append(t_ns)
-                q_parts.append(sent["plant/q_deg"])
-                g_parts.append(sent["goal/q_deg"])
+                q_parts.append(sent[Q.entity])
+                g_parts.append(sent[GOAL.entity])
                 self._live[seg.seq] = (t_parts, q_parts, g_parts, rows + len(t_ns))
+
+    def _send_transforms(self, seg: _Segment, data: np.ndarray, t_ns: np.ndarray) -> None:
+        """The arm's joints at q and the ghost's at q_goal, at most ``transform_rate_hz`` (sim
+        time); the ghost only when its goal moved since it was posed last."""
+        import rerun as rr
+
+        lay = seg.layout
+        pick = []
+        for i, t_i in enumerate(data[:, 0]):
+            if t_i >= seg.next_transform_t_s:
+                pick.append(i)
+                seg.next_transform_t_s = t_i + self._transform_period_s - 1e-9
+        if not pick:
+            return
+        rows = data[pick]
+        tf_times = [rr.TimeColumn(TIMELINE, duration=_as_td64(t_ns[pick]))]
+        for j, joint in seg.scene.arm_joints:
+            columns = joint.compute_transform_columns(rows[:, lay.q][:, j].tolist(), clamp=False)
+            seg.rec.send_columns(transform_entity(joint.name), indexes=tf_times, columns=columns)
+        goals = rows[:, lay.goal]
+        moved = []
+        last = seg.ghost_goal
+        for k, goal in enumerate(goals):
+            if np.all(np.isfinite(goal)) and (last is None or not np.array_equal(goal, last)):
+                moved.append(k)
+                last = goal
+        seg.ghost_goal = last
+        if moved:
+            ghost_times = [rr.TimeColumn(TIMELINE, duration=_as_td64(t_ns[[pick[k] for k in moved]]))]
+            for j, joint in seg.scene.ghost_joints:
+                columns = joint.compute_transform_columns(goals[moved, j].tolist(), clamp=False)
+                seg.rec.send_columns(ghost_transform_entity(joint.name), indexes=ghost_times, columns=columns)
 
     def _send_events(self, seg: _Segment, events: list) -> None:
         import rerun as rr
@@ -763,10 +852,35 @@ class RunRecorder:
             bucket[2].append(level)
         for kind, (t_ns, texts, levels) in by_kind.items():
             seg.rec.send_columns(
-                f"events/{kind}",
-                indexes=[rr.TimeColumn("time", duration=_as_td64(np.array(t_ns, dtype=np.int64)))],
+                event_entity(kind),
+                indexes=[rr.TimeColumn(TIMELINE, duration=_as_td64(np.array(t_ns, dtype=np.int64)))],
                 columns=rr.TextLog.columns(text=texts, level=levels),
             )
+
+    def _apply_retention(self) -> None:
+        """(writer) Apply the retention policy when it is due: never to a file still being written."""
+        policy = self._retention
+        now_s = self._wall_clock()
+        if policy is None or now_s < self._next_retention_s:
+            return
+        self._next_retention_s = now_s + self._retention_period_s
+        with self._status_lock:
+            current = self._current
+        if current is None or current.path is None:
+            return
+        with self._status_lock:
+            protected = set(self._open_files)
+        removed = apply_retention(self._directory, policy, now_s, protected, busy_s=self._retention_period_s)
+        if not removed:
+            return
+        names = tuple(f.name for f in removed)
+        total = sum(f.size_bytes for f in removed)
+        with self._status_lock:
+            self._removed_files += len(removed)
+            self._removed_bytes += total
+            self._last_removed = names
+        self.event("retention", f"retention: removed {len(removed)} recording(s), {total / 1e6:.1f} MB, to keep "
+                                f"{policy.describe()}: {', '.join(names)}", level="WARN")
 
     def _close_stream(self, seg: _Segment) -> None:
         """Finish ``seg``'s file (flush, footer) and remember its live metrics."""
@@ -786,6 +900,8 @@ class RunRecorder:
             self._live.pop(seg.seq, None)
             if self._current is seg:
                 self._current = None
+            if seg.path is not None:
+                self._open_files.discard(seg.path.name)
         logger.info("recording %s finished (%d rows)", seg.path, seg.rows_written)
 
 
@@ -793,19 +909,26 @@ class RunRecorder:
 
 
 class LoopFeed:
-    """What the runtime's loop thread calls each control tick (and, without ticks, at the
-    control rate): it starts a new run when the loop or its mode changed, logs the changes
-    it sees since the last row as events, and appends the row. Never raises: an error is
-    logged once and counted, and after ten the feed stops.
+    """What the runtime's loop thread calls each control tick (and between ticks when
+    :meth:`due` says a row is due): it starts a new run when the loop or its mode changed,
+    logs the changes it sees since the last row as events, and appends the row. Never raises:
+    an error is logged once and counted, and after ten the feed stops.
 
     Args:
         recorder: the recorder rows go to.
         extra_meta: more fields for each run's meta/run (e.g. the seed).
+        rate: what a row is (:data:`RECORD_RATES`): ``"control"``, one per control tick and,
+            without ticks (open loop, e-stop), one per control period; ``"physics"``, one per
+            physics step the loop reads (1 kHz on the simulators), the ticks' rows among them, so
+            the file shows the arm between ticks too (about three times the size).
     """
 
-    def __init__(self, recorder: RunRecorder, *, extra_meta: dict | None = None) -> None:
+    def __init__(self, recorder: RunRecorder, *, extra_meta: dict | None = None, rate: str = "control") -> None:
+        if rate not in RECORD_RATES:
+            raise ValueError(f"rate must be one of {', '.join(RECORD_RATES)}, got {rate!r}")
         self.recorder = recorder
         self._extra = dict(extra_meta or {})
+        self._rate = rate
         self._loop: Any = None
         self._mode: str | None = None
         self._period_s = 0.0
@@ -820,6 +943,11 @@ class LoopFeed:
         """Errors the feed caught (it stops after ten)."""
         return self._errors
 
+    @property
+    def rate(self) -> str:
+        """What a row is (:data:`RECORD_RATES`)."""
+        return self._rate
+
     def start(self) -> None:
         """Start the recorder's writer; the next row starts a new run (also after a :meth:`close`)."""
         self._loop = self._mode = None
@@ -831,9 +959,14 @@ class LoopFeed:
         """End the run and finish its file (the loop thread has stopped)."""
         self.recorder.close()
 
-    def due(self, t_s: float) -> bool:
-        """Whether a sample row is due at sim time ``t_s`` (open loop, e-stop: no ticks)."""
-        return t_s >= self._next_sample_t_s - 1e-9
+    def due(self, t_s: float, ticking: bool = False) -> bool:
+        """Whether a row is due for the measurement at sim time ``t_s`` that is no control tick's
+        (the tick's own row comes with it). ``ticking``: the loop runs control ticks (then rows
+        between them are due at the physics rate only); without ticks (open loop, e-stop, a
+        paused mode switch) one is due each control period."""
+        if self._rate == "physics":
+            return True
+        return not ticking and t_s >= self._next_sample_t_s - 1e-9
 
     def row(
         self,
@@ -874,8 +1007,11 @@ class LoopFeed:
         self._log_events(loop)
         telemetry, inertia = loop.telemetry_now()
         nan = math.nan
-        # a tick's goal is the one its controller step tracked (computed once, in run_tick)
+        # a tick's goal is the one its controller step tracked (computed once, in run_tick); between
+        # ticks (physics rate) the controller still tracks it; without ticks, the goal script's
         q_goal = loop.last_q_goal if step_s is not None else None
+        if q_goal is None and self._rate == "physics" and not estop and mode != "open-loop":
+            q_goal = loop.last_q_goal
         rec.append(
             t_s, m.q_rad, m.qd_rad_s, m.p_plus_kpa, m.p_minus_kpa,
             q_goal if q_goal is not None else loop.q_goal(t_goal_s), u,
@@ -920,6 +1056,8 @@ class LoopFeed:
             started_wall_s=time.time(),
             previous=self._previous,
             extra=self._extra,
+            weights=loop.active_weights,
+            record_rate=self._rate,
         )
         self.recorder.start_run(spec)
         self._previous = f"{info.name}/{mode}"

@@ -109,7 +109,8 @@ from console.control import (
 from console.goal import GoalKind, LiveGoal
 from console.loop.clock import Clock, SimClock
 from console.loop.events import EventLog, LoopEvent
-from console.recorder import DEFAULT_RECORDINGS_DIR, LoopFeed, RunRecorder
+from console.recorder import DEFAULT_RECORDINGS_DIR, RECORD_RATES, LoopFeed, RunRecorder
+from console.retention import RetentionPolicy
 from console.safe_names import safe_path, safe_stem
 
 __all__ = [
@@ -426,6 +427,12 @@ class Runtime:
         record: write every run (plant and controller mode; a plant switch, a controller
             switch or a reset starts a new one) to ``recordings_dir`` while the loop runs.
             Off by default for library use; ``softarm serve`` turns it on.
+        record_rate: what a recorded row is (:data:`console.recorder.RECORD_RATES`):
+            ``"control"``, one per control tick (and one per control period without ticks), or
+            ``"physics"``, one per physics step the loop reads (about three times the size).
+        retention: what to keep of the live recordings in ``recordings_dir``
+            (:class:`console.retention.RetentionPolicy`; None: every one); the recording being
+            written is never removed.
         clock: the loop's clock (default the wall clock, :func:`time.perf_counter`); with a
             :class:`console.loop.clock.SimClock` drive the loop with :meth:`advance` instead
             of a thread (tests, experiments, benchmarks: deterministic, no sleeps).
@@ -453,6 +460,8 @@ class Runtime:
         theta_dir: Path | str | None = None,
         recordings_dir: Path | str | None = None,
         record: bool = False,
+        record_rate: str = "control",
+        retention: RetentionPolicy | None = None,
         realtime: bool = False,
         clock: Clock = time.perf_counter,
     ) -> None:
@@ -463,11 +472,14 @@ class Runtime:
         if not (history_s > 0.0 and history_rate_hz > 0.0):
             raise ValueError(f"history_s and history_rate_hz must be positive, got {history_s}, {history_rate_hz}")
         validate_mode(controller, plant)
+        if record_rate not in RECORD_RATES:
+            raise ValueError(f"record_rate must be one of {', '.join(RECORD_RATES)}, got {record_rate!r}")
         self._factory = plant_factory or _default_factory(seed)
         self._recordings_dir = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
         self._theta_dir = Path(theta_dir) if theta_dir is not None else self._recordings_dir / "theta"
         # the run recorder: the loop thread hands it a row per tick (console.recorder); None: not recording
-        self._feed = LoopFeed(RunRecorder(self._recordings_dir), extra_meta={"seed": seed}) if record else None
+        self._feed = (LoopFeed(RunRecorder(self._recordings_dir, retention=retention), extra_meta={"seed": seed},
+                               rate=record_rate) if record else None)
         self._model_factory = model_factory or load_model
         self._controller_factory = controller_factory or build_controller
         self._clock = clock
@@ -1459,8 +1471,9 @@ class Runtime:
             if n > 0 or tick_now:
                 m = sim.read()
                 self._publish(m, loop)
-                if to_tick is None and self._feed is not None and self._feed.due(m.t_s):
-                    # no control ticks (open loop, e-stop, paused mode switch): record at the control rate
+                if not tick_now and self._feed is not None and self._feed.due(m.t_s, ticking=to_tick is not None):
+                    # a row between ticks: each physics step at the physics rate; without control ticks
+                    # (open loop, e-stop, paused mode switch) one per control period at the control rate
                     self._feed.row(loop, m, m.t_s, sim.u, None, None, self._payload_kg, self._estop_engaged,
                                    self._estop_reason)
                 if tick_now:  # due when its physics step was (to_tick - n < 0: already overdue)

@@ -114,6 +114,9 @@ def serve(
     token: str | None = None,
     recordings_dir: str | None = None,
     record: bool = True,
+    record_rate: str = "control",
+    keep_recordings_gb: float | None = None,
+    keep_recordings_days: float | None = None,
     hardware_file: str | None = None,
     calibration_file: str | None = None,
     allow_hosts: Sequence[str] = (),
@@ -137,6 +140,11 @@ def serve(
         recordings_dir: where each run's rerun recording goes (default ``recordings/``), with the
             theta files and presets in its ``theta`` and ``presets`` folders.
         record: record every run (:mod:`console.recorder`); False: nothing is written.
+        record_rate: what a recorded row is: ``"control"`` (one per control tick) or ``"physics"``
+            (one per physics step; :data:`console.recorder.RECORD_RATES`).
+        keep_recordings_gb, keep_recordings_days: keep the newest this many GB of live recordings,
+            or those of the last this many days, and remove the rest (:mod:`console.retention`;
+            None for both: keep every one). The recording being written is never removed.
         hardware_file: drive the real robot of this hardware file (plant/hardware/examples/)
             instead of a simulated ``plant``: the loop process connects to it after the
             controllers' warm-up (no heartbeat gap meanwhile) and before its loop starts.
@@ -177,6 +185,7 @@ def serve(
         folder = Path(recordings_dir) if recordings_dir is not None else DEFAULT_RECORDINGS_DIR
         loop = LoopProcess(LoopConfig(
             plant=plant, controller=controller, record=record, recordings_dir=str(folder),
+            record_rate=record_rate, keep_recordings_gb=keep_recordings_gb, keep_recordings_days=keep_recordings_days,
             hardware_file=hardware_file, calibration_file=calibration_file,
         )).start()
         runtime = loop.client()

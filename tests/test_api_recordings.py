@@ -194,3 +194,60 @@ def test_the_viewer_outlives_the_request_thread_that_opened_it(served) -> None:
         assert httpx.get(answers[0]["url"], timeout=10).status_code == 200
     finally:
         viewer.close()
+
+
+# -- two recordings compared ------------------------------------------------------------------------
+
+
+def test_compare_answers_both_runs_metrics_row_by_row(served) -> None:
+    client, rt, folder, first = served
+    current = rt.recorder.current_name()
+    answer = client.get("/api/recordings/compare", params={"a": first, "b": current})
+    assert answer.status_code == 200, answer.text
+    doc = answer.json()
+    assert (doc["a"], doc["b"]) == (first, current)
+    rows = {r["metric"]: (r["a"], r["b"]) for r in doc["rows"]}
+    assert rows["controller"] == ("ct-mpc", "fs-mpc") and rows["plant"] == ("grub", "grub")
+    assert rows["weight alpha at start"][0] == rows["weight alpha at start"][1]  # the same weights
+    a_rms = recording_metrics(folder / first)["joints"]["grub_joint"]
+    assert rows["RMS tracking error grub_joint [deg]"][0] == pytest.approx(a_rms)  # what `show` recomputes
+    assert rows["step time median [us]"][0] > 0 and rows["deadline misses"][0] >= 0
+
+
+@pytest.mark.parametrize("query, status", [
+    ({"a": "..%2Fx.rrd", "b": "y.rrd"}, 422),  # not a plain name
+    ({"a": "20200101-000000-none.rrd", "b": "y.rrd"}, 404),  # no such recording
+    ({"a": "SAME"}, 422),  # one recording with itself
+])
+def test_compare_refuses_what_it_cannot_compare(served, query: dict, status: int) -> None:
+    client, _rt, _folder, first = served
+    params = {k: first if v == "SAME" else v for k, v in query.items()}
+    if "b" not in params:
+        params["b"] = first
+    answer = client.get("/api/recordings/compare", params=params)
+    assert answer.status_code == status, answer.text
+    assert isinstance(answer.json()["detail"], str)
+
+
+def test_compare_open_writes_both_runs_into_one_file_outside_the_folder_and_opens_it(served) -> None:
+    from rerun.chunk import RrdReader
+
+    client, rt, folder, first = served
+    current = rt.recorder.current_name()
+    before = sorted(p.name for p in folder.iterdir())
+    answer = client.post("/api/recordings/compare/open", json={"a": first, "b": current, "label_a": "ct",
+                                                              "label_b": "fs"})
+    assert answer.status_code == 200, answer.text
+    doc = answer.json()
+    try:
+        assert httpx.get(doc["url"], timeout=10).status_code == 200
+        assert doc["name"] == f"compare-{Path(first).stem}--{Path(current).stem}.rrd"
+        path = client.app.state.rerun_viewer.path
+        assert path.name == doc["name"] and path.parent != folder
+        entities = {c.entity_path for c in RrdReader(str(path)).stream()}
+        assert {"/A/plant/q_deg", "/B/plant/q_deg", "/compare/metrics"} <= entities
+    finally:
+        client.app.state.rerun_viewer.close()
+    assert sorted(p.name for p in folder.iterdir()) == before  # nothing written into the recordings folder
+    bad = client.post("/api/recordings/compare/open", json={"a": first, "b": current, "label_a": "<script>"})
+    assert bad.status_code == 422

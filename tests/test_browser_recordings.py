@@ -1,15 +1,19 @@
 """End to end in Chromium: the operator page lists the console's recordings, opens one in rerun's web
-viewer and deletes one (after a confirm). Screenshots: test-artifacts/recordings-panel.png (the list)
-and test-artifacts/rerun-viewer.png (rerun's viewer with the recording)."""
+viewer and deletes one (after a confirm); and compares two King Louie runs, the thesis's weights
+against tuned ones: their metrics side by side on the page, one run opened in rerun laid out by its
+blueprint, both opened in rerun on a shared timeline. Screenshots: test-artifacts/recordings-panel.png
+(the list), test-artifacts/rerun-viewer.png (rerun's viewer with the recording), and :data:`SHOTS` in
+test-artifacts/recordings/ (or ``$SOFTARM_SCREENSHOTS_DIR``: ``docs/images`` for the docs)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-from conftest import port_is_free, send_json, wait_until
-from test_browser import chromium  # noqa: F401 - the shared Chromium fixture
+from conftest import REPO_ROOT, port_is_free, send_json, wait_until
+from test_browser import PlaywrightTimeoutError, chromium  # noqa: F401 - the shared Chromium fixture
 
 pytestmark = pytest.mark.browser
 
@@ -75,3 +79,119 @@ def test_operator_opens_a_recording_in_rerun_and_deletes_one(chromium, start_ser
     viewer_port = int(url.split("://127.0.0.1:", 1)[1].split("/", 1)[0])
     assert port_is_free(viewer_port)  # the console stopped rerun's viewer with itself
     assert sorted(p.name for p in tmp_path.glob("*.rrd")) == [second]
+
+
+# -- recordings that explain themselves: the blueprint, and two runs compared ----------------------
+
+TUNED_WEIGHTS = {  # the best of `softarm tune king-louie-steps --space console/tuning/spaces/king-louie-steps.toml`
+    "alpha": [10.0, 7.503066, 15.009474, 4.358610],  # (30 trials, TPE, seed 0: trial 27, mean RMS 11.7 deg
+    "beta": [0.7, 0.549688, 0.758320, 0.474238],  # against 13.1 with the thesis's weights; J1 does not move)
+    "gamma": [5e-05, 5.465073e-06, 5.465073e-06, 5.465073e-06],
+}
+STEPS = {"kind": "steps", "amplitude_deg": 40.0, "hold_s": 4.0, "joints": [2, 3, 4]}  # Fig 3.8's steps
+SHOTS = ("rerun-blueprint-king-louie.png", "recordings-compare.png", "rerun-compare.png")
+"""This test's screenshots (docs/images/<name> with $SOFTARM_SCREENSHOTS_DIR=docs/images)."""
+
+
+def shots_folder(artifacts_dir: Path) -> Path:
+    from test_browser_walkthrough import SCREENSHOTS_ENV
+
+    given = os.environ.get(SCREENSHOTS_ENV)
+    path = (REPO_ROOT / given) if given else artifacts_dir / "recordings"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def drawn(page, path: Path, timeout_s: float = 180.0) -> None:
+    """Screenshot rerun's viewer once it has drawn: two screenshots in a row alike (it has loaded the
+    file and stopped redrawing; a canvas has no DOM to wait on)."""
+    last: list[bytes] = []
+
+    def settled() -> bool:
+        shot = page.screenshot(timeout=120_000)
+        same = bool(last) and shot == last[-1] and len(shot) > 50_000
+        last.append(shot)
+        return same
+
+    wait_until(settled, "rerun's viewer to load and draw the recording", timeout_s=timeout_s, poll_s=2.0)
+    path.write_bytes(last[-1])
+
+
+def test_operator_compares_the_thesis_weights_with_tuned_ones(chromium, start_serve, artifacts_dir: Path,  # noqa: F811
+                                                              tmp_path: Path) -> None:
+    shots = shots_folder(artifacts_dir)
+    with start_serve("--plant", "king-louie", "--recordings-dir", str(tmp_path)) as served:
+        api = served.base_url
+        console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
+        thesis = wait_until(lambda: call(f"{api}/api/recordings/current")["name"], "the first recording")
+        call(f"{api}/api/goal", "PUT", STEPS)
+        wait_until(lambda: call(f"{api}/api/recordings/current")["metrics"]["duration_s"] > 10.0,
+                   "10 s with the thesis's weights", timeout_s=120)
+        call(f"{api}/api/gains", "PATCH", TUNED_WEIGHTS)
+        call(f"{api}/api/reset", "POST")  # a new run (t = 0), with the tuned weights from its start
+        tuned = wait_until(lambda: (n := call(f"{api}/api/recordings/current")["name"]) != thesis and n,
+                           "the tuned run's recording")
+        call(f"{api}/api/goal", "PUT", STEPS)
+        wait_until(lambda: call(f"{api}/api/recordings/current")["metrics"]["duration_s"] > 10.0,
+                   "10 s with the tuned weights", timeout_s=120)
+        call(f"{api}/api/reset", "POST")  # the tuned run's file finished, about as long as the thesis's
+        wait_until(lambda: call(f"{api}/api/recordings/current")["name"] not in (thesis, tuned, None),
+                   "the next run's recording")
+
+        page = chromium.new_page(viewport={"width": 1400, "height": 1300})  # the whole comparison in view
+        viewer = chromium.new_page(viewport={"width": 1600, "height": 1000})
+        try:
+            page.goto(console_url)
+            for name in (thesis, tuned):  # tick both (the list is rebuilt every 3 s: retry a lost click)
+                box = page.locator(f'#recordings tr[data-name="{name}"] input.compare-pick')
+
+                def ticked(b=box) -> bool:
+                    try:
+                        b.check(timeout=2_000)
+                        return b.is_checked(timeout=2_000)
+                    except PlaywrightTimeoutError:
+                        return False
+
+                wait_until(ticked, f"{name} ticked", timeout_s=90, poll_s=0.5)
+            page.locator("#compare-button").click()
+            table, error = page.locator("#compare-table"), page.locator("#recordings-error")
+            wait_until(lambda: table.is_visible() or error.is_visible(), "the comparison table", timeout_s=60)
+            assert table.is_visible(), error.inner_text()
+            rows = {r.locator("td").nth(0).inner_text(): (r.locator("td").nth(1).inner_text(),
+                                                         r.locator("td").nth(2).inner_text())
+                    for r in page.locator("#compare-rows tr").all()}
+            assert rows["weight alpha at start"] == ("[10, 10, 10, 10]", "[10, 7.503, 15.01, 4.359]"), rows
+            for link in ("2", "3", "4"):  # the moving links' step metrics, both sides numbers
+                a, b = rows[f"link {link} RMS error [deg]"]
+                assert float(a) > 0 and float(b) > 0, (link, a, b)
+            api_rows = call(f"{api}/api/recordings/compare?a={thesis}&b={tuned}")["rows"]
+            assert [r["metric"] for r in api_rows] == list(rows)  # the page shows what the API answers
+            page.locator("#estop").click(trial=True)  # the comparison leaves the e-stop within reach
+            page.locator("#compare-dialog").screenshot(path=str(shots / "recordings-compare.png"))
+            # the 3D view renders in software all the time (about a core): rerun's viewer gets the CPU
+            page.evaluate("document.getElementById('viser').remove()")
+
+            # one run in rerun: laid out by its blueprint (the arm and its goal ghost, tracking per joint)
+            page.locator(f'#recordings tr[data-name="{thesis}"] button.open-rerun').click()
+            link = page.locator("#rerun-open a", has_text=thesis)
+            link.wait_for(state="visible", timeout=120_000)
+            viewer.goto(link.get_attribute("href"))
+            viewer.bring_to_front()
+            drawn(viewer, shots / "rerun-blueprint-king-louie.png")
+
+            # both runs in rerun, on a shared timeline
+            page.locator("#compare-open").click()
+            link = page.locator("#rerun-open a", has_text="compare-")
+            link.wait_for(state="visible", timeout=120_000)
+            url = link.get_attribute("href")
+            assert url.startswith("http://127.0.0.1:")
+            viewer.goto(url)
+            viewer.bring_to_front()
+            drawn(viewer, shots / "rerun-compare.png")
+        finally:
+            viewer.close()
+            page.close()
+        assert not any(p.name.startswith("compare-") for p in tmp_path.iterdir())  # not in the recordings folder
+        assert served.interrupt() == 0, served.output()
+    for name in SHOTS:
+        assert (shots / name).stat().st_size > 50_000, name

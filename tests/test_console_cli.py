@@ -98,3 +98,41 @@ def test_unknown_controller_is_refused_by_the_cli() -> None:
     )
     assert result.returncode == 2
     assert "pid" in result.stderr and "ct-mpc" in result.stderr and "open-loop" in result.stderr
+
+
+def test_serve_records_at_the_rate_asked_and_applies_its_retention_policy(start_serve, tmp_path) -> None:
+    import os
+    import time
+
+    from conftest import wait_until
+
+    old = tmp_path / "20200101-000000-grub-ct-mpc.rrd"  # a live recording of 8 days ago
+    old.write_bytes(b"x" * 1000)
+    eight_days_ago = time.time() - 8 * 86400
+    os.utime(old, (eight_days_ago, eight_days_ago))
+    kept = tmp_path / "experiments" / "old.rrd"  # not a live recording: never a candidate
+    kept.parent.mkdir()
+    kept.write_bytes(b"x")
+    os.utime(kept, (eight_days_ago, eight_days_ago))
+    with start_serve("--plant", "grub", "--recordings-dir", str(tmp_path), "--record-rate", "physics",
+                     "--keep-recordings-days", "7") as served:
+        line = served.wait_for_line(r"recordings:\s+(.+)").group(1)
+        assert "physics step" in line and "at most 7 days old" in line, line
+        current = wait_until(lambda: (c := get_json(f"{served.base_url}/api/recordings/current"))["name"] and c,
+                             "the first recording")
+        assert current["record_rate"] == "physics" and current["retention"] == "at most 7 days old"
+        wait_until(lambda: not old.exists(), "the 8-day-old recording removed")
+        removed = get_json(f"{served.base_url}/api/recordings/current")
+        assert removed["removed_files"] == 1 and removed["last_removed"] == [old.name]
+        assert served.interrupt() == 0, served.output()
+    assert kept.exists()
+
+
+def test_a_bad_retention_option_is_refused_before_anything_starts() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "console.cli", "serve", "--keep-recordings-gb", "-1"],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 2
+    assert "--keep-recordings-gb" in result.stderr and "positive" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from conftest import SimRuntime, get_json, port_is_free, send_json, wait_until
+from conftest import SimRuntime, get_json, port_is_free, send_json, wait_sim_s, wait_until
 from console.goal import build_steps
 from console.recorder import RunRecorder, RunSpec, recording_file_name
 from console.recording import RecordingError, complete_prefix_bytes, read_series, recording_metrics, recording_summary
@@ -239,17 +239,41 @@ class Faulty:
 
 
 def test_open_loop_is_recorded_at_the_control_rate(tmp_path: Path) -> None:
-    with Runtime("grub", controller="open-loop", warm_up=False, record=True, recordings_dir=tmp_path) as rt:
-        wait_until(lambda: (m := rt.recorder.live_metrics()) and m["duration_s"] > 1.0, "1 s of open loop")
+    with SimRuntime("grub", controller="open-loop", warm_up=False, record=True, recordings_dir=tmp_path) as rt:
+        wait_sim_s(rt, 1.0)
         u = rt.rest_input() + np.array([5.0, 0.0])
         rt.set_command(u)
-        time.sleep(0.3)
+        wait_sim_s(rt, 0.3)
     path = only_file(tmp_path)
     assert path.name.endswith("-grub-open-loop.rrd")
     t, u_rec = read_series(path, "command/u")
     assert 0.9 * 300 <= len(t) / (t[-1] - t[0]) <= 1.05 * 300  # the Grub's control rate
     np.testing.assert_allclose(u_rec[-1], u)
     assert np.all(np.isnan(read_series(path, "controller/step_time_us")[1]))  # no controller step ran
+
+
+@pytest.mark.parametrize("controller", ["ct-mpc", "open-loop"])
+def test_at_the_physics_rate_every_physics_step_is_a_row_the_ticks_among_them(tmp_path: Path,
+                                                                               controller: str) -> None:
+    with SimRuntime("grub", controller=controller, warm_up=False, record=True, recordings_dir=tmp_path,
+                    record_rate="physics") as rt:
+        rt.start_goal("steps", steps_goal(rt, amplitude_deg=10.0, hold_s=0.5), repeat=True)
+        wait_sim_s(rt, 1.5)
+        assert rt.recorder.status().record_rate == "physics"
+    path = only_file(tmp_path)
+    t, q = read_series(path, "plant/q_deg")
+    assert np.all(np.diff(t) > 0)  # one row per step, none twice
+    physics_hz = rt.info.rate_hz
+    assert 0.95 * physics_hz <= len(t) / (t[-1] - t[0]) <= 1.01 * physics_hz
+    step_t, step_us = read_series(path, "controller/step_time_us")
+    ticks = np.isfinite(step_us[:, 0])
+    if controller == "ct-mpc":  # the ticks' rows, at the control rate, among the physics steps' rows
+        assert 0.9 * 300 <= ticks.sum() / (t[-1] - t[0]) <= 1.05 * 300
+        goal_t, goal = read_series(path, "goal/q_deg")
+        assert np.all(np.isfinite(goal))  # between ticks the goal is the one the controller tracks
+    else:
+        assert not ticks.any()
+    assert recording_summary(path)["meta"]["record_rate"] == "physics"
 
 
 def test_controller_faults_and_solver_failures_are_logged(tmp_path: Path) -> None:

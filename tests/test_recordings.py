@@ -151,10 +151,11 @@ def test_a_writer_killed_between_two_series_leaves_metrics_of_the_rows_both_have
 
     def cut(drop_goal_rows: int, shift: bool = False):
         def reader(p):
-            meta, series, names = read(p)
-            t, v = recording._joined(series["goal/q_deg"])
-            series = {**series, "goal/q_deg": [(t[:-drop_goal_rows] + (1 if shift else 0), v[:-drop_goal_rows])]}
-            return meta, series, names
+            got = read(p)
+            t, v = recording._joined(got.series["goal/q_deg"])
+            got.series = {**got.series,
+                          "goal/q_deg": [(t[:-drop_goal_rows] + (1 if shift else 0), v[:-drop_goal_rows])]}
+            return got
         return reader
 
     monkeypatch.setattr(recording, "_read_chunks", cut(1))

@@ -230,6 +230,8 @@ poll();
 // -- Recordings (GET /api/recordings, /api/recordings/current): every run of the console is a rerun
 // file; list them with size and length, download, delete (not the one being written), and open one in
 // rerun's web viewer (POST /api/recordings/{name}/open starts it on 127.0.0.1 and answers its URL).
+// Tick two to compare them: their metrics side by side (GET /api/recordings/compare), and both in
+// rerun on a shared timeline (POST /api/recordings/compare/open).
 
 const RECORDINGS_POLL_MS = 3000;
 
@@ -270,14 +272,13 @@ async function answerOf(response) {
   return body;
 }
 
-async function openInRerun(name, button) {
+// Start a rerun web viewer (``request`` answers {name, url}) and open it in a new tab.
+async function startViewer(button, request) {
   button.disabled = true;
   const previous = button.textContent;
   button.textContent = "starting\u2026";
   try {
-    const answer = await answerOf(
-      await fetch(`/api/recordings/${encodeURIComponent(name)}/open`, { method: "POST" }),
-    );
+    const answer = await request();
     const link = $("rerun-link");
     link.href = answer.url;
     link.textContent = `${answer.name} in rerun`;
@@ -291,6 +292,74 @@ async function openInRerun(name, button) {
     button.textContent = previous;
   }
 }
+
+function openInRerun(name, button) {
+  return startViewer(button, async () => answerOf(
+    await fetch(`/api/recordings/${encodeURIComponent(name)}/open`, { method: "POST" }),
+  ));
+}
+
+// The recordings ticked for comparing, oldest tick first (at most two: a third replaces the first).
+const comparePicks = [];
+let compared = null; // the pair the table shows
+
+function pickForCompare(name, ticked) {
+  const at = comparePicks.indexOf(name);
+  if (ticked && at < 0) {
+    comparePicks.push(name);
+    if (comparePicks.length > 2) comparePicks.shift();
+  } else if (!ticked && at >= 0) {
+    comparePicks.splice(at, 1);
+  }
+  showComparePicks();
+}
+
+function showComparePicks() {
+  for (const box of document.querySelectorAll("#recordings input.compare-pick")) {
+    box.checked = comparePicks.includes(box.closest("tr").dataset.name);
+  }
+  $("compare-button").disabled = comparePicks.length !== 2;
+  $("compare-picked").textContent = comparePicks.length === 2
+    ? `A: ${comparePicks[0]} \u00b7 B: ${comparePicks[1]}`
+    : "tick two recordings to compare them";
+}
+
+function compareCell(value) {
+  if (value === null || value === undefined) return "\u2013";
+  if (typeof value === "number") return Number.isInteger(value) ? String(value) : fmt(value, 3);
+  return String(value);
+}
+
+async function compareRecordings() {
+  if (comparePicks.length !== 2) return;
+  const [a, b] = comparePicks;
+  try {
+    const answer = await answerOf(await fetch(
+      `/api/recordings/compare?a=${encodeURIComponent(a)}&b=${encodeURIComponent(b)}`, { cache: "no-store" },
+    ));
+    compared = [answer.a, answer.b];
+    $("compare-a").textContent = `A: ${answer.a}`;
+    $("compare-b").textContent = `B: ${answer.b}`;
+    $("compare-rows").replaceChildren(...answer.rows.map((row) => {
+      const tr = document.createElement("tr");
+      for (const value of [row.metric, compareCell(row.a), compareCell(row.b)]) tr.insertCell().textContent = value;
+      return tr;
+    }));
+    const dialog = $("compare-dialog");
+    if (!dialog.open) dialog.show(); // non-modal: the e-stop and the rest of the page stay usable
+    showRecordingsError(null);
+  } catch (err) {
+    showRecordingsError(`compare failed: ${err.message}`);
+  }
+}
+
+$("compare-button").addEventListener("click", compareRecordings);
+$("compare-close").addEventListener("click", () => $("compare-dialog").close());
+$("compare-open").addEventListener("click", () => {
+  if (!compared) return;
+  const [a, b] = compared;
+  startViewer($("compare-open"), () => sendJson("POST", "/api/recordings/compare/open", { a, b }));
+});
 
 async function deleteRecording(name) {
   if (!window.confirm(`Delete the recording ${name}? This cannot be undone.`)) return;
@@ -325,6 +394,12 @@ function recordingRow(rec) {
   run.append(what, facts);
   const actions = row.insertCell();
   actions.className = "recording-actions";
+  const pick = document.createElement("input");
+  pick.type = "checkbox";
+  pick.className = "compare-pick";
+  pick.title = `compare ${rec.name} with another`;
+  pick.checked = comparePicks.includes(rec.name);
+  pick.addEventListener("change", () => pickForCompare(rec.name, pick.checked));
   const download = document.createElement("a");
   download.href = `/api/recordings/${encodeURIComponent(rec.name)}/download`;
   download.textContent = "\u2913";
@@ -344,7 +419,7 @@ function recordingRow(rec) {
   remove.title = rec.current ? "being written: cannot be deleted" : `delete ${rec.name}`;
   remove.disabled = rec.current;
   remove.addEventListener("click", () => deleteRecording(rec.name));
-  actions.append(download, open, remove);
+  actions.append(pick, download, open, remove);
   return row;
 }
 
@@ -365,13 +440,22 @@ async function refreshRecordings() {
       const live = current.metrics;
       const rms = live && Object.values(live.joints).filter((v) => typeof v === "number");
       const worst = rms && rms.length ? ` \u00b7 RMS err up to ${fmt(Math.max(...rms), 2)} deg` : "";
+      const rate = current.record_rate === "physics" ? " \u00b7 every physics step" : "";
+      const keeps = current.retention
+        ? ` \u00b7 keeps ${current.retention}${current.removed_files ? ` (removed ${current.removed_files})` : ""}`
+        : "";
       state.textContent = current.name
-        ? `recording ${current.name}${live ? ` \u00b7 ${fmtLength(live.duration_s)}` : ""}${worst}`
+        ? `recording ${current.name}${live ? ` \u00b7 ${fmtLength(live.duration_s)}` : ""}${worst}${rate}${keeps}`
         : "recording (waiting for the first rows)";
       state.classList.remove("fault");
     }
     $("recordings").replaceChildren(...list.recordings.map(recordingRow));
     $("recordings-empty").hidden = list.recordings.length > 0;
+    const present = new Set(list.recordings.map((rec) => rec.name));
+    for (let i = comparePicks.length - 1; i >= 0; i -= 1) {
+      if (!present.has(comparePicks[i])) comparePicks.splice(i, 1); // deleted meanwhile
+    }
+    showComparePicks();
   } catch (err) {
     showRecordingsError(`recordings: ${err.message}`);
   } finally {

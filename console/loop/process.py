@@ -83,6 +83,9 @@ class LoopConfig:
         hardware_file: drive the real robot of this hardware file (None: simulate).
         calibration_file: its zero-pose calibration.
         realtime: the loop thread asks for real-time scheduling.
+        record_rate: what a recorded row is (:data:`console.recorder.RECORD_RATES`).
+        keep_recordings_gb, keep_recordings_days: the retention policy of the live recordings
+            (:meth:`console.retention.RetentionPolicy.from_options`; None for both: keep every one).
     """
 
     plant: str = "king-louie"
@@ -93,6 +96,9 @@ class LoopConfig:
     hardware_file: str | None = None
     calibration_file: str | None = None
     realtime: bool = True
+    record_rate: str = "control"
+    keep_recordings_gb: float | None = None
+    keep_recordings_days: float | None = None
 
 
 def _runs_dir() -> Path:
@@ -192,6 +198,7 @@ class _LoopService:
 
 def _build_runtime(cfg: LoopConfig) -> tuple[Any, Any]:
     """The runtime of ``cfg`` (started) and its hardware plant (connected), or None."""
+    from console.retention import RetentionPolicy
     from console.runtime import Runtime
 
     hardware = None
@@ -207,8 +214,10 @@ def _build_runtime(cfg: LoopConfig) -> tuple[Any, Any]:
         hardware = HardwarePlant(config, calibration=calibration, connect=False)
         plant = config.plant
     factory = (lambda _name: hardware) if hardware is not None else None
+    retention = RetentionPolicy.from_options(cfg.keep_recordings_gb, cfg.keep_recordings_days)
     runtime = Runtime(plant, controller=cfg.controller, seed=cfg.seed, recordings_dir=Path(cfg.recordings_dir),
-                      record=cfg.record, plant_factory=factory, realtime=cfg.realtime)
+                      record=cfg.record, record_rate=cfg.record_rate, retention=retention, plant_factory=factory,
+                      realtime=cfg.realtime)
     if cfg.realtime:  # after the warm-up (seconds of compiling), before any thread starts: they inherit it
         from console.loop.realtime import raise_helpers
 
