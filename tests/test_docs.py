@@ -29,6 +29,7 @@ import pytest
 import yaml
 
 from conftest import REPO_ROOT
+from test_browser import chromium  # noqa: F401 - the shared Chromium fixture
 from test_browser_walkthrough import SCREENSHOTS
 
 if str(REPO_ROOT) not in sys.path:  # scripts/ is the checkout's, not an installed package
@@ -203,3 +204,33 @@ def test_the_readme_is_one_page_that_points_into_the_docs() -> None:
     linked_pages = set(re.findall(r"\]\(docs/([^)#]+\.md)", readme))
     config = yaml.safe_load((REPO_ROOT / "mkdocs.yml").read_text())
     assert linked_pages and linked_pages <= set(_nav_pages(config["nav"]))
+
+
+@pytest.mark.browser
+def test_the_getting_started_and_http_api_pages_render_in_chromium(site: Path, chromium, artifacts_dir: Path) -> None:  # noqa: F811
+    """The built site as a reader sees it (Chromium, from the files): the getting-started page with
+    its walk's screenshots loaded, the HTTP API page with the e-stop's operation. Screenshots:
+    test-artifacts/docs/getting-started.png and http-api.png."""
+    shots = artifacts_dir / "docs"
+    shots.mkdir(exist_ok=True)
+    page = chromium.new_page(viewport={"width": 1280, "height": 1400})
+    try:
+        page.goto((site / "getting-started" / "index.html").as_uri())
+        assert page.locator("article h1").first.inner_text().rstrip("\u00b6") == "Getting started"
+        images = page.locator("article img")
+        assert images.count() >= len(SCREENSHOTS)
+        for i in range(images.count()):  # each screenshot of the walk is there and decoded
+            assert images.nth(i).evaluate("img => img.complete && img.naturalWidth > 0"), images.nth(i).get_attribute("src")
+        page.screenshot(path=str(shots / "getting-started.png"))
+
+        page.goto((site / "http-api" / "index.html").as_uri())
+        assert page.locator("article h1").first.inner_text().rstrip("\u00b6") == "The HTTP API"
+        estop = page.locator("article h4", has_text="POST /api/estop").first
+        estop.scroll_into_view_if_needed()
+        assert estop.is_visible()
+        page.goto((site / "http-api" / "index.html").as_uri())  # the page's top for the screenshot
+        page.screenshot(path=str(shots / "http-api.png"))
+    finally:
+        page.close()
+    for name in ("getting-started.png", "http-api.png"):
+        assert (shots / name).stat().st_size > 20_000, name
