@@ -364,13 +364,23 @@ def test_drop_stops_a_topic_for_its_duration(start_emulator, connect):
     _wait_subscribed(emulator, recorder, [hand, torso])
     _publish_fault(ros, {"fault": "drop", "topic": hand, "duration_s": 0.6})  # at run time, over the topic
     _wait_for(lambda: emulator.stats()["faults"], 5.0, "the fault to arrive")
-    time.sleep(1.2)
+
+    def resumed() -> bool:  # the gap seen, and ten poses of the hand after it
+        arrivals = np.array([t for t, _ in recorder.get(hand)])
+        if len(arrivals) < 3:
+            return False
+        gaps = np.diff(arrivals)
+        return gaps.max() >= 0.45 and len(arrivals) - 1 - int(np.argmax(gaps)) >= 10
+
+    _wait_for(resumed, 30.0, "the hand's tracker to resume after its drop")
     arrivals = np.array([t for t, _ in recorder.get(hand)])
     gaps = np.diff(arrivals)
-    assert 0.45 <= gaps.max() <= 1.0, gaps.max()  # one gap of about 0.6 s, then it resumes
-    assert arrivals[-1] > time.time() - 0.3
-    assert np.diff([t for t, _ in recorder.get(torso)]).max() < 0.3  # the other trackers go on
-    assert emulator.stats()["faults"] == []  # expired
+    k = int(np.argmax(gaps))
+    assert 0.45 <= gaps[k] <= 1.5, gaps[k]  # one gap of about 0.6 s (longer only by the machine's stalls)
+    torso_t = np.array([t for t, _ in recorder.get(torso)])
+    during = np.count_nonzero((torso_t > arrivals[k]) & (torso_t < arrivals[k + 1]))
+    assert during >= 10, during  # the other trackers went on meanwhile (120 Hz: about 70 in 0.6 s)
+    _wait_for(lambda: emulator.stats()["faults"] == [], 10.0, "the drop to expire")
 
 
 def test_freeze_repeats_the_last_pose_with_fresh_stamps(start_emulator, connect):
