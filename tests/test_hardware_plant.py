@@ -34,7 +34,7 @@ PERIOD_S = 1.0 / 300.0
 SLACK_S = 0.03  # scheduling slack on 2 shared cores, on top of one control period
 # roslibpy's reactor and the test's loop share this Python process (one GIL), and the
 # emulator's process shares the 2 cores: a message's delivery stalls now and then by up
-# to ~50 ms, which the hardware files' stale_s of 50 ms rightly calls stale. The
+# to ~50 ms, which a stale_s of 50 ms (the schema's default) rightly calls stale. The
 # end-to-end tests run with 100 ms (the watchdog's own tests use 50 ms on a fake clock).
 STALE_S = 0.1
 TRACKING_STALE_S = 0.25  # the tracking tests: about control, not the watchdog, on a loaded machine
@@ -227,8 +227,9 @@ def test_keepalive_resends_the_held_command_once_per_command_period():
 
 def test_offline_plant_without_data_latches_stale_and_writes_the_safe_state():
     clock = FakeClock()
-    hp = HardwarePlant(load_hardware_config(example_path("grub")), connect=False, clock=clock)
-    clock.t += 0.051
+    config = load_hardware_config(example_path("grub"))
+    hp = HardwarePlant(config, connect=False, clock=clock)
+    clock.t += config.safety.stale_s + 0.001  # no sample ever, past the file's stale limit
     m = hp.read()
     assert m.faults & Fault.STALE_SENSOR
     s = hp.write(Command(np.array([60.0, 60.0])))
@@ -300,7 +301,7 @@ def test_a_silent_sensor_topic_is_a_clear_error():
 
 
 def test_a_malformed_hardware_file_is_refused_before_connecting(tmp_path):
-    text = example_path("grub").read_text().replace("stale_s = 0.05", "stale_s = -1.0")
+    text = example_path("grub").read_text().replace("stale_s = 0.15", "stale_s = -1.0")
     path = tmp_path / "grub.toml"
     path.write_text(text)
     with pytest.raises(HardwareConfigError, match=r"safety.stale_s"):

@@ -35,11 +35,12 @@ HEARTBEAT_TIMEOUT_S = 2.0
 def hardware_file(tmp_path: Path, port: int) -> Path:
     text = example_path("grub").read_text()
     text = re.sub(r"(?m)^port = 9090", f"port = {port}", text)
-    text = re.sub(r"(?m)^stale_s = 0\.05", f"stale_s = {STALE_S}", text)
+    text = re.sub(r"(?m)^stale_s = [0-9.]+ ", f"stale_s = {STALE_S} ", text)
     text = re.sub(r"(?m)^heartbeat_timeout_s = 0\.1 ", f"heartbeat_timeout_s = {HEARTBEAT_TIMEOUT_S} ", text)
     path = tmp_path / "grub-emulated.toml"
     path.write_text(text)
     config = load_hardware_config(path)
+    assert (config.safety.stale_s, config.safety.heartbeat_timeout_s) == (STALE_S, HEARTBEAT_TIMEOUT_S)
     assert config.rosbridge.port == port and config.safety.heartbeat_timeout_s == HEARTBEAT_TIMEOUT_S
     return path
 
