@@ -39,6 +39,7 @@ from collections.abc import Sequence
 __all__ = ["main", "build_parser"]
 
 PLANT_CHOICES = ("grub", "king-louie", "baxter")  # plant.PLANT_NAMES, without importing numpy yet
+RECORD_RATE_CHOICES = ("control", "physics")  # console.recorder.RECORD_RATES, the same way
 # console.control.CONTROL_MODES, without importing numpy yet (a test checks they agree)
 CONTROLLER_CHOICES = (
     "open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator", "mrac-mpc", "mrac-direct", "composite-mpc",
@@ -193,7 +194,7 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-record", action="store_true", help="do not record the runs")
     p.add_argument(
-        "--record-rate", choices=("control", "physics"), default="control",
+        "--record-rate", choices=RECORD_RATE_CHOICES, default="control",
         help="a recorded row per control tick (control, the default) or per physics step the loop reads "
         "(physics: the arm between ticks too, about three times the size)",
     )

@@ -5,24 +5,14 @@ plant, the mode or the plant's clock changes (a plant switch, a controller switc
 a plant reset: each starts a new run in a new file, and the old one is finished
 cleanly). Each run goes to ``<dir>/<YYYYmmdd-HHMMSS>-<plant>-<controller>.rrd``
 (local time of its start; ``-2``, ``-3``, ... when that name is taken), in the
-entity layout of :mod:`console.recording`, so ``softarm recordings list|show``,
+entity layout of :mod:`console.recording_layout` (the one list of paths; the operator's
+guide's "Recordings" table says what each holds), so ``softarm recordings list|show|compare``,
 :func:`~console.recording.recording_summary` and
 :func:`~console.recording.recording_metrics` read live recordings as they read the
-experiments'::
-
-    meta/run                       the run: plant, controller, joints, start time (static JSON)
-    plant/q_deg, plant/qd_deg_s    per control tick (or, in open loop and under the e-stop,
-    plant/p_plus_kpa, p_minus_kpa  at the control rate), on the ``time`` timeline (sim s)
-    plant/payload_kg
-    goal/q_deg, command/u          the goal the controller tracked, the input written
-    controller/step_time_us        the controller step (NaN when no step ran)
-    controller/tick_latency_us     from when the tick was due to its command written, wall time
-    adaptive/q_ref_deg, adaptive/omega_rad_s2, adaptive/theta   (adaptive modes)
-    estimator/inertia_kg_m2        (the Grub's inertia estimators)
-    events/<kind>                  TextLog: run, gains, adaptive_gains, law, goal, payload,
-                                   estop, fault, solver
-    <the URDF>, transforms/<joint> the arm's URDF (rerun's URDF loader) and its joints'
-                                   Transform3D at up to 30 Hz, so the 3D view moves
+experiments'. Each file starts with its blueprint (:mod:`console.recording_blueprint`) and
+the arm's meshes, once and compactly (:mod:`console.recording_scene`); a row is written per
+control tick, or per physics step the loop reads (``rate="physics"``); the retention policy
+(:mod:`console.retention`) removes old recordings from the writer thread.
 
 Threads. The runtime's loop thread calls :class:`LoopFeed` once per row; the feed
 detects what changed (by identity: new gains, goal, law, payload, e-stop, fault
