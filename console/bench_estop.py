@@ -8,7 +8,9 @@ own process, free loopback ports, a token), puts ``readers`` reads in flight at 
 the control loop has taken the stop) and releases it again. Beside each e-stop, under the
 same load, it times ``GET /api/estop``, which runs in the server's worker pool as every
 sync route does: the ratio of the two is what the e-stop would cost if it waited behind
-the reads. Reported: median and worst of both, how long the loop process took to take each
+the reads. The readers run in a process of their own, and the e-stop is timed from a client
+of its own, so that what is timed is the server's answer, not the bench's queue of answers to
+parse. Reported: median and worst of both, how long the loop process took to take each
 stop once it got it (the answer's ``latency_ms``), and whether every answer said "engaged".
 """
 
@@ -55,43 +57,67 @@ def _spread_ms(values: list[float]) -> dict[str, float]:
     return {"median_ms": statistics.median(values) * 1e3, "worst_ms": max(values) * 1e3, "n": len(values)}
 
 
-async def _measure(server: BenchServer, cfg: EStopBenchConfig) -> dict[str, Any]:
-    limits = httpx.Limits(max_connections=cfg.readers + 8, max_keepalive_connections=cfg.readers + 8)
-    stop = asyncio.Event()
-    reads = [0]
-
-    async with httpx.AsyncClient(base_url=server.base_url, timeout=60.0, limits=limits,
-                                 headers=server.headers) as client:
+async def _read_until(base_url: str, headers: dict, readers: int, stop: Any, count: Any) -> None:
+    """``readers`` reads in flight until ``stop`` is set, each completed one counted in ``count``."""
+    limits = httpx.Limits(max_connections=readers + 8, max_keepalive_connections=readers + 8)
+    async with httpx.AsyncClient(base_url=base_url, timeout=60.0, limits=limits, headers=headers) as client:
         async def reader(i: int) -> None:
             k = i
             while not stop.is_set():
-                await client.get(_READS[k % len(_READS)])
-                reads[0] += 1
+                try:
+                    await client.get(_READS[k % len(_READS)])
+                except httpx.HTTPError:  # the server stopping under us at the end
+                    return
+                with count.get_lock():
+                    count.value += 1
                 k += 1
 
-        readers = [asyncio.create_task(reader(i)) for i in range(cfg.readers)]
-        estop_s, taken_s, pooled_s, engaged = [], [], [], 0
-        try:
-            await asyncio.sleep(cfg.settle_s)
+        await asyncio.gather(*(reader(i) for i in range(readers)))
+
+
+def _readers_process(base_url: str, headers: dict, readers: int, stop: Any, count: Any) -> None:
+    """The readers' process: their client work (parsing 60 answers at a time) must not queue the
+    e-stop's answer in the timing process."""
+    asyncio.run(_read_until(base_url, headers, readers, stop, count))
+
+
+def _measure(server: BenchServer, cfg: EStopBenchConfig) -> dict[str, Any]:
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    stop, count = ctx.Event(), ctx.Value("q", 0)
+    readers = ctx.Process(target=_readers_process, name="softarm-bench-readers", daemon=True,
+                          args=(server.base_url, dict(server.headers), cfg.readers, stop, count))
+    readers.start()
+    estop_s, taken_s, pooled_s, engaged = [], [], [], 0
+    try:
+        deadline = time.monotonic() + 60.0
+        while cfg.readers and count.value < cfg.readers and time.monotonic() < deadline:
+            time.sleep(0.05)  # every reader has had an answer: all of them are in flight
+        time.sleep(cfg.settle_s)
+        with httpx.Client(base_url=server.base_url, timeout=60.0, headers=server.headers) as client:
             for _ in range(cfg.tries):
                 t0 = time.perf_counter()
-                answer = await client.post("/api/estop", json={"reason": "bench"})
+                answer = client.post("/api/estop", json={"reason": "bench"})
                 estop_s.append(time.perf_counter() - t0)
                 body = answer.json() if answer.status_code == 200 else {}
                 engaged += body.get("engaged") is True
                 if body.get("latency_ms") is not None:
                     taken_s.append(body["latency_ms"] / 1e3)
                 t0 = time.perf_counter()
-                await client.get("/api/estop")
+                client.get("/api/estop")
                 pooled_s.append(time.perf_counter() - t0)
-                await client.post("/api/estop/clear")
-                await asyncio.sleep(cfg.settle_s)
-        finally:
-            stop.set()
-            await asyncio.gather(*readers, return_exceptions=True)
+                client.post("/api/estop/clear")
+                time.sleep(cfg.settle_s)
+    finally:
+        stop.set()
+        readers.join(30.0)
+        if readers.is_alive():
+            readers.terminate()
+            readers.join(5.0)
     estop, pooled = _spread_ms(estop_s), _spread_ms(pooled_s)
     return {
-        "estop": estop, "pooled_read": pooled, "engaged_answers": engaged, "reads_completed": reads[0],
+        "estop": estop, "pooled_read": pooled, "engaged_answers": engaged, "reads_completed": int(count.value),
         "taken_by_the_loop": _spread_ms(taken_s) if taken_s else None,
         "ratio_median": pooled["median_ms"] / estop["median_ms"] if estop["median_ms"] > 0 else None,
     }
@@ -100,7 +126,7 @@ async def _measure(server: BenchServer, cfg: EStopBenchConfig) -> dict[str, Any]
 def run_estop_bench(cfg: EStopBenchConfig) -> dict[str, Any]:
     """Start the console, measure, stop it; the results as a JSON-ready dict."""
     with BenchServer(LoadConfig(plant=cfg.plant, controller=cfg.controller)) as server:
-        result = asyncio.run(_measure(server, cfg))
+        result = _measure(server, cfg)
     return {"config": {"plant": cfg.plant, "controller": cfg.controller, "readers": cfg.readers,
                        "tries": cfg.tries}, **result}
 
