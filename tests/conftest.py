@@ -60,6 +60,21 @@ def _no_sim_runtime_outlives_its_test():
         rt.stop()
 
 
+def rrd_entities(path: Path) -> dict[str, list]:
+    """A recording's entities (its recording store, not its blueprint): path -> the record
+    batches of its chunks, in file order."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in RrdReader(str(path)).stream():
+            out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    return out
+
+
 def wait_until(predicate, what: str, timeout_s: float = 30.0, poll_s: float = 0.02):
     """Poll ``predicate`` until it returns something truthy (and return that); fail after
     ``timeout_s`` of wall time, and, while a :class:`SimRuntime` runs (each poll drives it

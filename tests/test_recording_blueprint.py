@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.compute as pc
 import pytest
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, rrd_entities
 from rerun.chunk import RrdReader
 
 from console.recording import (
@@ -204,14 +204,6 @@ def read_blueprint(path: Path) -> Blueprint:
     return Blueprint(store.application_id, views, containers, root)
 
 
-def read_entities(path: Path) -> dict[str, list]:
-    """The recording store's entities: path: record batches of its chunks."""
-    out: dict[str, list] = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in RrdReader(str(path)).stream():
-            out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
-    return out
 
 
 def columns_of(batches: list) -> int | None:
@@ -240,7 +232,7 @@ def check_views_name_what_is_written(path: Path, empty_ok: set[str] = frozenset(
     with one name (and colour, width, visibility) per column. ``empty_ok``: origins of views that
     may show nothing in this file (say why where used)."""
     bp = read_blueprint(path)
-    entities = read_entities(path)
+    entities = rrd_entities(path)
     assert bp.application_id == recording_application_id(path)  # rerun applies it to this recording
     views = bp.reachable_views()
     assert views and {v.id for v in views} == set(bp.views)  # no view left out of the layout
@@ -438,7 +430,7 @@ def test_a_live_recording_s_blueprint_shows_what_the_recorder_wrote(live_file) -
     eye = robot_scene(model.urdf_path, model.joint_names).eye  # it opens looking at the arm
     np.testing.assert_allclose(arm.eye["position"], eye[0], atol=1e-6)
     np.testing.assert_allclose(arm.eye["look_target"], eye[1], atol=1e-6)
-    entities = read_entities(live_file)
+    entities = rrd_entities(live_file)
     assert any(e.startswith(f"/{TRANSFORMS}/") for e in entities)
     assert any(e.startswith(f"/{GOAL_GHOST}/{TRANSFORMS}/") for e in entities)  # the ghost moves to q_goal
     [events] = [v for v in bp.reachable_views() if v.kind == "TextLog"]
@@ -483,9 +475,9 @@ def comparison(files, tmp_path_factory) -> Path:
 
 
 def test_a_comparison_file_holds_both_runs_under_A_and_B(files, comparison) -> None:
-    merged = read_entities(comparison)
+    merged = rrd_entities(comparison)
     for prefix, source in (("A", files["adaptive"]), ("B", files["plain"])):
-        original = read_entities(source)
+        original = rrd_entities(source)
         series = {e: b for e, b in original.items() if columns_of(b)}
         assert len(series) >= 9
         shift = min(first_time_ns(b) for b in series.values())
@@ -499,7 +491,7 @@ def test_a_comparison_file_holds_both_runs_under_A_and_B(files, comparison) -> N
 
 
 def test_a_comparison_file_s_metrics_name_both_runs_and_their_rms(files, comparison) -> None:
-    merged = read_entities(comparison)
+    merged = rrd_entities(comparison)
     [text] = [_one(b.column("TextDocument:text").to_pylist()[-1]) for b in merged[f"/{COMPARE_METRICS}"]]
     assert text.startswith("# adaptive against CT")
     assert "| metric | adaptive: adaptive.rrd | CT: plain.rrd |" in text
@@ -528,7 +520,7 @@ def test_a_comparison_file_s_blueprint_shows_both_runs(comparison) -> None:
 def test_align_start_puts_both_first_samples_at_zero_and_none_keeps_the_sim_times(files, tmp_path) -> None:
     for align, starts in (("start", (0, 0)), ("none", (0, 5_000_000_000))):  # B's run began at t = 5 s
         out = write_comparison(files["adaptive"], files["plain"], tmp_path / f"{align}.rrd", align=align)
-        merged = read_entities(out)
+        merged = rrd_entities(out)
         for prefix, start in zip(("A", "B"), starts):
             assert first_time_ns(merged[f"/{prefix}/{Q.entity}"]) == start, (align, prefix)
             assert first_time_ns(merged[f"/{prefix}/{GOAL.entity}"]) == start, (align, prefix)
@@ -543,7 +535,7 @@ def test_comparing_a_live_run_with_an_experiment_keeps_the_events_aligned(live_f
     experiment = write_experiment(tmp_path / "kl.rrd", joints=tuple(model.joint_names),
                                   inputs=tuple(model.input_names))
     out = write_comparison(experiment, live_file, tmp_path / "live-vs-experiment.rrd", labels=("exp", "live"))
-    merged = read_entities(out)
+    merged = rrd_entities(out)
     assert first_time_ns(merged[f"/B/{Q.entity}"]) == 0  # the live run began at t = 10 s
     goal_t = first_time_ns(merged[f"/B/{EVENTS}/goal"])
     assert goal_t == pytest.approx(0.5e9, abs=2e6)  # logged 0.5 s into the run
@@ -604,7 +596,7 @@ def test_compare_out_writes_the_comparison_file(files, tmp_path) -> None:
     assert result.returncode == 0, result.stderr
     assert str(out) in result.stdout and out.is_file()
     assert _text_row(result.stdout, "RMS tracking error shoulder [deg]") == ["2", "3"]
-    merged = read_entities(out)
+    merged = rrd_entities(out)
     assert f"/A/{Q.entity}" in merged and f"/B/{Q.entity}" in merged
     text = _one(merged[f"/{COMPARE_METRICS}"][-1].column("TextDocument:text").to_pylist()[-1])
     assert "# ad against ct" in text

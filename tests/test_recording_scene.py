@@ -6,14 +6,14 @@ ghost's translucent blue."""
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
-from rerun.chunk import RrdReader
 from scipy.spatial import cKDTree
+
+from conftest import rrd_entities
 
 from console.recording_layout import (
     GOAL_GHOST,
@@ -170,14 +170,6 @@ def test_a_mesh_smaller_than_a_cell_vanishes_without_error() -> None:
 # -- the robots' scenes ----------------------------------------------------------------
 
 
-def _entities(path: Path) -> dict[str, list]:
-    """entity path: the record batches of its chunks, of a recording's first store."""
-    out: dict[str, list] = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in RrdReader(str(path)).stream():
-            out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
-    return out
 
 
 def _column(batches: list, name: str):
@@ -211,7 +203,7 @@ def baxter(tmp_path_factory):
     scene = robot_scene(urdf, BAXTER_RIGHT_ARM)
     path = _write_scene(scene, tmp_path_factory.mktemp("scene") / "baxter.rrd")
     loader = {c.entity_path for c in UrdfTree.from_file_path(urdf).stream()}  # robot_scene set ROS_PACKAGE_PATH
-    return scene, path, _entities(path), loader
+    return scene, path, rrd_entities(path), loader
 
 
 def test_baxter_s_meshes_are_logged_compactly(baxter) -> None:
@@ -305,7 +297,7 @@ def test_king_louie_s_primitives_and_ghost(tmp_path: Path) -> None:
     assert scene.has_ghost
     path = _write_scene(scene, tmp_path / "king-louie.rrd")
     assert path.stat().st_size < 1e6
-    entities = _entities(path)
+    entities = rrd_entities(path)
     arm = {e.split("/")[3] for e in entities if e.startswith("/king_louie_arm/visual_geometries/")}
     ghost = {e.split("/")[4]: b for e, b in entities.items()
              if e.startswith(f"/{GOAL_GHOST}/king_louie_arm/visual_geometries/")}
