@@ -111,12 +111,12 @@ def wait_sim_s(rt, duration_s: float, timeout_s: float = 60.0) -> None:
 
 class SlowController:
     """A controller stand-in whose step takes ``step_s`` (longer than a control period: deadline
-    misses) and holds the input it was reset to: on ``clock`` (a SimClock, moved on by the
-    step) or, without one, on the wall clock (it sleeps)."""
+    misses) and holds the input it was reset to: its step moves ``clock`` (the runtime's
+    SimClock) on by ``step_s``."""
 
     failures = 0
 
-    def __init__(self, step_s: float, clock: SimClock | None = None) -> None:
+    def __init__(self, step_s: float, clock: SimClock) -> None:
         self.step_s = step_s
         self.clock = clock
         self.u = None
@@ -130,10 +130,7 @@ class SlowController:
         pass
 
     def step(self, x, q_goal_rad):
-        if self.clock is not None:
-            self.clock.advance(self.step_s)
-        else:
-            time.sleep(self.step_s)
+        self.clock.advance(self.step_s)
         return type("Out", (), {"u": self.u})()
 
 

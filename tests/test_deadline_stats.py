@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import SlowController, wait_until
+from conftest import SimRuntime, SlowController, wait_until
 
 from console.app import create_app
 from console.control import ClosedLoop
@@ -27,6 +27,7 @@ from console.deadline import (
     histogram_spread,
     summarize,
 )
+from console.loop.clock import SimClock
 from console.runtime import Runtime
 from plant import load_model
 from plant.interface import Measurement
@@ -235,16 +236,17 @@ def test_reset_stats_starts_the_accounting_over() -> None:
 
 @pytest.fixture
 def slow_grub() -> Iterator[tuple[Runtime, TestClient]]:
-    slow = SlowController(2 * PERIOD_S)  # a step of twice the control period
-    with Runtime("grub", controller_factory=lambda *args: slow, warm_up=False) as rt, \
+    clock = SimClock()
+    slow = SlowController(2 * PERIOD_S, clock)  # a step of twice the control period
+    with SimRuntime("grub", clock=clock, controller_factory=lambda *args: slow, warm_up=False) as rt, \
             TestClient(create_app(rt, None)) as client:
         yield rt, client
 
 
-def test_a_sleeping_controller_misses_its_deadlines_in_the_live_loop(slow_grub) -> None:
+def test_a_slow_controller_misses_its_deadlines_in_the_live_loop(slow_grub) -> None:
     rt, _client = slow_grub
-    stats = wait_until(lambda: (s := rt.snapshot().control).deadline and s.deadline.ticks >= 10 and s,
-                       "ten written ticks")
+    stats = wait_until(lambda: (s := rt.snapshot().control).deadline and s.deadline.ticks >= 10
+                       and s.deadline.latency and s, "ten written ticks and their percentiles")
     # every written tick ended at least one step (6.7 ms, two periods) after it was due
     assert stats.deadline_misses == stats.deadline.ticks
     assert stats.deadlines_met == 0.0
