@@ -47,6 +47,7 @@ from typing import Callable
 import numpy as np
 
 import plant
+from console.loop.core import control_ticks
 from controllers.mpc import ControlOutput, LinearizedMPC
 from controllers.qp import PEER_SOLVERS, make_solver
 from plant import Command
@@ -99,6 +100,11 @@ def bench_goal(plant_name: str, n_joints: int, k: int, rate_hz: float) -> np.nda
     return goal
 
 
+def _goal_of(plant_name: str, n_joints: int, rate_hz: float) -> Callable[[float], np.ndarray]:
+    """:func:`bench_goal` as a function of the tick's time."""
+    return lambda t_s: bench_goal(plant_name, n_joints, int(round(t_s * rate_hz)), rate_hz)
+
+
 def _split(step_s: np.ndarray, binding: np.ndarray) -> tuple[float | None, float | None]:
     free, bound = step_s[~binding], step_s[binding]
     return (float(np.median(free) * 1e6) if free.size else None,
@@ -114,18 +120,10 @@ def _time_controller(
     sim = SimulatedPlant.create(name, joints=joints, backend="compiled")
     model = plant.load_model(name, joints=joints)
     ctl = LinearizedMPC(model, method, 1.0 / rate_hz, horizon, backend=backend.rstrip("!"), shortcut=shortcut)
-    ctl.reset(sim.u)
     step, solver, binding = np.empty(ticks), np.empty(ticks), np.zeros(ticks, bool)
-    for k in range(ticks):
-        sim.advance_to(k / rate_hz)
-        x = sim.read().x
-        goal = bench_goal(name, model.n_joints, k, rate_hz)
-        t0 = time.perf_counter()
-        out = ctl.step(x, goal)
-        step[k] = time.perf_counter() - t0
-        solver[k] = out.plan.solver_time_s
-        binding[k] = not out.plan.unconstrained.all()
-        sim.write(Command(out.u))
+    for tick in control_ticks(sim, ctl, _goal_of(name, model.n_joints, rate_hz), ticks, rate_hz):
+        k, plan = tick.k, tick.output.plan
+        step[k], solver[k], binding[k] = tick.step_s, plan.solver_time_s, not plan.unconstrained.all()
     warm = slice(ticks // 10, None)  # the first ticks warm caches up
     free, bound = _split(step[warm], binding[warm])
     return BenchRow(
@@ -214,20 +212,22 @@ def bench_stages(ticks: int = 400) -> tuple[list[dict], dict[str, list]]:
         sim = SimulatedPlant.create(name, joints=joints, backend="compiled")
         model = plant.load_model(name, joints=joints)
         ctl = LinearizedMPC(model, "ct", 1.0 / rate, horizon)
-        ctl.reset(sim.u)
         stages, totals, binding, states = np.zeros((ticks, len(STAGES))), np.empty(ticks), np.zeros(ticks, bool), []
         qps: list = []
-        for k in range(ticks):
-            sim.advance_to(k / rate)
-            x = sim.read().x
-            t0 = time.perf_counter()
-            out, stages[k] = staged_step(ctl, x, bench_goal(name, model.n_joints, k, rate))
-            totals[k] = time.perf_counter() - t0
+        staged: list[np.ndarray] = []
+
+        def step(x: np.ndarray, q_goal: np.ndarray, ctl=ctl, staged=staged) -> ControlOutput:
+            out, times = staged_step(ctl, x, q_goal)
+            staged.append(times)
+            return out
+
+        for tick in control_ticks(sim, ctl, _goal_of(name, model.n_joints, rate), ticks, rate, step=step):
+            k, out = tick.k, tick.output
+            stages[k], totals[k] = staged[-1], tick.step_s
             binding[k] = not out.plan.unconstrained.all()
-            states.append(x)
+            states.append(tick.measurement.x)
             for i in np.flatnonzero(~out.plan.unconstrained):
                 qps.append((int(i),) + ctl.solver.condensed_qp(int(i)) + (out.plan.u[i].ravel().copy(),))
-            sim.write(Command(out.u))
         warm = slice(ticks // 10, None)
         label = f"{name} {model.n_joints}j CT T={horizon}"
         row = {"config": label, "ticks": ticks - ticks // 10, "binding_pct": 100.0 * float(np.mean(binding[warm])),
@@ -306,17 +306,13 @@ def bench_adaptive(ticks: int = 400) -> list[dict]:
     for name in ADAPTIVE_BENCH:
         sim = SimulatedPlant(plant.load_model("king-louie", payload_kg=3 * plant.LB_KG))
         ctl = make_controller(name, plant.load_model("king-louie"), 1.0 / rate, 35, joints=(1, 2, 3))
-        ctl.reset(sim.u)
         step, binding = np.empty(ticks), np.zeros(ticks, bool)
-        for k in range(ticks):
-            sim.advance_to(k / rate)
-            goal = np.deg2rad([0.0, 20.0, 20.0, 20.0]) * ((k // int(rate)) % 2)
-            x = sim.read().x
-            t0 = time.perf_counter()
-            out = ctl.step(x, goal)
-            step[k] = time.perf_counter() - t0
-            binding[k] = not out.plan.unconstrained.all()
-            sim.write(Command(out.u))
+
+        def goal(t_s: float) -> np.ndarray:  # 20 deg on links 2-4 every other second
+            return np.deg2rad([0.0, 20.0, 20.0, 20.0]) * (int(round(t_s * rate)) // int(rate) % 2)
+
+        for tick in control_ticks(sim, ctl, goal, ticks, rate):
+            step[tick.k], binding[tick.k] = tick.step_s, not tick.output.plan.unconstrained.all()
         warm = slice(ticks // 10, None)
         free, bound = _split(step[warm], binding[warm])
         rows.append({"controller": name, "median_us": float(np.median(step[warm]) * 1e6),
@@ -370,20 +366,17 @@ def bench_closed_loop(duration_s: float = 4.0) -> dict[str, dict]:
             sim = SimulatedPlant.create(name, backend=backend)
             model = plant.load_model(name)
             ctl = LinearizedMPC(model, "ct", 1.0 / rate, horizon, joints=joints)
-            ctl.reset(sim.u)
             links = list(joints or range(model.n_joints))
             ticks = int(round(duration_s * rate))
-            controller_s = 0.0
+            hold = int(round(hold_s * rate))
+
+            def goal(t_s: float, links=links, hold=hold, amplitude_deg=amplitude_deg, n=model.n_joints) -> np.ndarray:
+                q = np.zeros(n)
+                q[links] = np.deg2rad(amplitude_deg) * float((int(round(t_s * rate)) // hold) % 2 == 0)
+                return q
+
             t_start = time.perf_counter()
-            for k in range(ticks):
-                sim.advance_to(k / rate)
-                x = sim.read().x
-                goal = np.zeros(model.n_joints)
-                goal[links] = np.deg2rad(amplitude_deg) * float((k // int(round(hold_s * rate))) % 2 == 0)
-                t0 = time.perf_counter()
-                out_k = ctl.step(x, goal)
-                controller_s += time.perf_counter() - t0
-                sim.write(Command(out_k.u))
+            controller_s = sum(tick.step_s for tick in control_ticks(sim, ctl, goal, ticks, rate))
             wall = time.perf_counter() - t_start
             out[name][backend] = {"rtf": duration_s / wall, "controller_pct": 100.0 * controller_s / wall,
                                   "seconds": duration_s}

@@ -7,6 +7,7 @@ import pytest
 import scipy.optimize
 
 import plant
+from console.loop.core import control_ticks
 from controllers.condensed import Plan
 from controllers.discretization import AffineModel
 from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_weights
@@ -130,16 +131,12 @@ def test_closed_loop_baxter_three_joints_reaches_a_20_deg_step(baxter3: plant.Ar
     rate = 300.0
     ctl = NonlinearMPC(baxter3, 1 / rate, 30)
     sim = SimulatedPlant.create("baxter", joints=BAXTER_3)
-    ctl.reset(sim.u)
     goal = np.deg2rad(np.full(3, 20.0))
     q = []
-    for k in range(int(1.2 * rate)):
-        sim.advance_to(k / rate)
-        m = sim.read()
-        out = ctl.step(m.x, goal)
-        assert np.all(out.u >= baxter3.u_min) and np.all(out.u <= baxter3.u_max)
-        sim.write(Command(out.u))
-        q.append(m.q_rad)
+    for tick in control_ticks(sim, ctl, lambda t: goal, int(1.2 * rate), rate):
+        u = tick.output.u
+        assert np.all(u >= baxter3.u_min) and np.all(u <= baxter3.u_max)
+        q.append(tick.measurement.q_rad)
     q_deg = np.rad2deg(np.array(q))
     assert ctl.failures == 0
     assert np.all(np.abs(q_deg[-1] - 20.0) < 1.0)  # within 5% of the step

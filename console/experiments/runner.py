@@ -22,7 +22,6 @@ import dataclasses
 import json
 import logging
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -31,6 +30,7 @@ import numpy as np
 
 import plant
 from console.experiments.schema import ControllerSection, Experiment, ExperimentError
+from console.loop.core import control_ticks
 from console.recording import RunArrays, write_run_recording
 from controllers import linearization as lin
 from controllers.adaptive import AdaptiveGains, AdaptiveMPC
@@ -40,7 +40,6 @@ from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_w
 from controllers.goals import SineTrajectory, StepSequence
 from controllers.metrics import rms_error_deg, step_metrics
 from controllers.registry import ADAPTIVE_NAMES, make_controller
-from plant import Command
 from plant.impedance import ImpedanceArm
 from plant.integrators import rk4_step
 from plant.simulator import SimConfig, SimulatedPlant, make_simulated_plant
@@ -169,10 +168,10 @@ def _controller(setup: _Setup, section: ControllerSection, dt: float, horizon: i
 
 
 def _run_loop(
-    ctl, sim: SimulatedPlant, goal, n_ticks: int, dt: float, progress: Progress | None, label: str
+    ctl, sim: SimulatedPlant, goal, n_ticks: int, rate_hz: float, progress: Progress | None, label: str
 ) -> RunArrays:
-    """Tick ``ctl`` against ``sim`` for ``n_ticks`` control periods, recording everything."""
-    ctl.reset(sim.u)
+    """Tick ``ctl`` against ``sim`` for ``n_ticks`` control periods (:func:`console.loop.core.control_ticks`),
+    recording everything."""
     info = sim.info
     n, nu = info.n_joints, info.n_inputs
     pneumatic = info.input_kind == plant.InputKind.PRESSURE
@@ -192,19 +191,13 @@ def _run_loop(
     if estimating:
         arrays.inertia_kg_m2 = np.empty(n_ticks)
     every = max(1, n_ticks // 100)
-    for k in range(n_ticks):
-        t_tick = k * dt
-        sim.advance_to(t_tick)
-        m = sim.read()
-        q_goal = goal(t_tick)
-        t0 = time.perf_counter()
-        out = ctl.step(m.x, q_goal)
-        arrays.step_time_s[k] = time.perf_counter() - t0
-        sim.write(Command(out.u))
-        arrays.t_s[k] = t_tick
+    for tick in control_ticks(sim, ctl, goal, n_ticks, rate_hz):
+        k, m, out = tick.k, tick.measurement, tick.output
+        arrays.step_time_s[k] = tick.step_s
+        arrays.t_s[k] = tick.t_s
         arrays.q_rad[k], arrays.qd_rad_s[k] = m.q_rad, m.qd_rad_s
         arrays.p_plus_kpa[k], arrays.p_minus_kpa[k] = m.p_plus_kpa, m.p_minus_kpa
-        arrays.u[k], arrays.q_goal_rad[k] = out.u, q_goal
+        arrays.u[k], arrays.q_goal_rad[k] = out.u, tick.q_goal_rad
         arrays.qp_time_s[k] = out.plan.solver_time_s
         arrays.fallbacks[k] = int(out.plan.fallback.sum())
         if adaptive:
@@ -232,7 +225,7 @@ def simulate_closed_loop(
         ctl.reference_passthrough = e.goal.kind == "sine"  # thesis: q_ref = q_goal for sines
     sim = make_simulated_plant(setup.true_model, _sim_config(e), seed=e.seed, backend=e.plant.backend)
     n_ticks = int(round((duration_s or e.duration_s) * rate))
-    return _run_loop(ctl, sim, setup.goal, n_ticks, dt, progress, section.display)
+    return _run_loop(ctl, sim, setup.goal, n_ticks, rate, progress, section.display)
 
 
 def warm_up_theta(setup: _Setup, section: ControllerSection, out_dir: Path, progress: Progress | None = None):
@@ -250,7 +243,7 @@ def warm_up_theta(setup: _Setup, section: ControllerSection, out_dir: Path, prog
     warmup = e.adaptation.warmup_s
     repeats = e.goal.model_copy(update={"n_steps": max(e.goal.n_steps, math.ceil(warmup / e.goal.hold_s) + 1)})
     goal = _goal(e.model_copy(update={"goal": repeats}), setup.true_model.n_joints, setup.joints)
-    _run_loop(ctl, sim, goal, int(round(warmup * rate)), dt, progress, f"theta_m=0 {section.display}")
+    _run_loop(ctl, sim, goal, int(round(warmup * rate)), rate, progress, f"theta_m=0 {section.display}")
     path = save_theta(out_dir / f"theta-m0-{_slug(section.display)}.json", ctl, e.plant.name)
     return ctl, path
 
