@@ -50,6 +50,22 @@ class SimRuntime(Runtime):
         super().stop(timeout_s)
 
 
+ONE_AT_A_TIME = ("browser", "realtime")
+"""The markers of the tests that want the machine to themselves: Chromium rendering in software
+(about a core each), and the loop on the wall clock against its loads. On pytest-xdist's workers
+(``make test``: ``-n 2 --dist loadgroup``) they run one after the other on one worker while the
+other worker takes the rest."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Schedule for pytest-xdist's ``--dist loadgroup``: the tests of :data:`ONE_AT_A_TIME` in one
+    group, every other test with the tests of its file (its module fixtures, a wheel built, the
+    docs site, are then built once, on one worker). Without xdist the marker does nothing."""
+    for item in items:
+        alone = any(item.get_closest_marker(name) for name in ONE_AT_A_TIME)
+        item.add_marker(pytest.mark.xdist_group("one-at-a-time" if alone else item.path.stem))
+
+
 @pytest.fixture(autouse=True)
 def _no_sim_runtime_outlives_its_test():
     """A SimRuntime a test left started would turn the next test's wall-clock waits into drives

@@ -4,7 +4,11 @@ No timing is judged (the machine is shared)."""
 
 from __future__ import annotations
 
+import pytest
+
 from console.bench_estop import EStopBenchConfig, format_estop_bench, run_estop_bench
+
+pytestmark = pytest.mark.realtime  # the loop, its loads and its clients in processes of their own, on the wall clock
 
 
 def test_a_short_run_reports_every_stop_and_the_loops_part_of_it() -> None:

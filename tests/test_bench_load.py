@@ -13,6 +13,8 @@ import pytest
 from console.bench_load import LoadConfig, format_load_bench
 from console.cli import build_parser, load_bench_config
 
+pytestmark = pytest.mark.realtime  # the loop, its loads and its clients in processes of their own, on the wall clock
+
 PHASE_KEYS = {
     "wall_s", "control_rate_hz", "rate_hz", "ticks", "ticks_written", "ticks_due", "deadlines_met",
     "deadline_misses", "skipped_ticks", "jitter", "start_latency", "latency", "step_time", "loop_rate_hz",

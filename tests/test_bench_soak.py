@@ -5,7 +5,11 @@ The latch count is reported, not judged (the machine is shared)."""
 
 from __future__ import annotations
 
+import pytest
+
 from console.bench_soak import SoakConfig, format_soak_bench, run_soak_bench
+
+pytestmark = pytest.mark.realtime  # the loop, its loads and its clients in processes of their own, on the wall clock
 
 
 def test_a_short_soak_reports_and_the_robot_killed_leaves_the_console_safe_and_up() -> None:

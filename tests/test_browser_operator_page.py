@@ -22,8 +22,14 @@ def test_operator_pauses_the_run_and_runs_an_experiment_from_the_page(chromium, 
         api = served.base_url
         page, _frame = open_console(chromium, served, height=1400)
         try:
+            page.locator("#run-state", has_text="running").wait_for(timeout=60_000)  # the page polls the run
             page.locator("#run-pause").click(timeout=30_000)
-            wait_until(lambda: get_json(f"{api}/api/run")["paused"], "the pause")
+            try:
+                wait_until(lambda: get_json(f"{api}/api/run")["paused"], "the pause", timeout_s=60)
+            except BaseException:
+                error = page.locator("#run-error")
+                print("the page's run error:", error.inner_text() if error.is_visible() else "none shown")
+                raise
             page.locator("#run-state", has_text="paused").wait_for(timeout=10_000)
             t_paused = get_json(f"{api}/api/run")["t_s"]
             page.wait_for_timeout(500)

@@ -57,9 +57,7 @@ def test_operator_opens_a_recording_in_rerun_and_deletes_one(chromium, start_ser
             try:
                 viewer.goto(url)
                 assert viewer.title() == "Rerun Viewer"
-                viewer.wait_for_timeout(15_000)  # let it load the recording and draw (a software rasterizer here)
-                # a software-rendered WebGL page on a busy machine: a screenshot may wait long for a frame
-                viewer.screenshot(path=str(artifacts_dir / "rerun-viewer.png"), timeout=120_000)
+                drawn(viewer, artifacts_dir / "rerun-viewer.png")  # loaded and drawn (a software rasterizer here)
             finally:
                 viewer.close()
             for other in chromium.contexts[0].pages if chromium.contexts else []:
@@ -91,6 +89,13 @@ TUNED_WEIGHTS = {  # the best of `softarm tune king-louie-steps --space console/
 STEPS = {"kind": "steps", "amplitude_deg": 40.0, "hold_s": 4.0, "joints": [2, 3, 4]}  # Fig 3.8's steps
 SHOTS = ("rerun-blueprint-king-louie.png", "recordings-compare.png", "rerun-compare.png")
 """This test's screenshots (docs/images/<name> with $SOFTARM_SCREENSHOTS_DIR=docs/images)."""
+
+
+def for_the_docs() -> bool:
+    """Screenshots for the docs were asked for (``make screenshots``)."""
+    from test_browser_walkthrough import SCREENSHOTS_ENV
+
+    return bool(os.environ.get(SCREENSHOTS_ENV))
 
 
 def shots_folder(artifacts_dir: Path) -> Path:
@@ -171,13 +176,16 @@ def test_operator_compares_the_thesis_weights_with_tuned_ones(chromium, start_se
             # the 3D view renders in software all the time (about a core): rerun's viewer gets the CPU
             page.evaluate("document.getElementById('viser').remove()")
 
-            # one run in rerun: laid out by its blueprint (the arm and its goal ghost, tracking per joint)
-            page.locator(f'#recordings tr[data-name="{thesis}"] button.open-rerun').click()
-            link = page.locator("#rerun-open a", has_text=thesis)
-            link.wait_for(state="visible", timeout=120_000)
-            viewer.goto(link.get_attribute("href"))
-            viewer.bring_to_front()
-            drawn(viewer, shots / "rerun-blueprint-king-louie.png")
+            if for_the_docs():
+                # one run in rerun, laid out by its blueprint (the arm and its goal ghost, tracking per
+                # joint), for the docs only: opening one run is the first test's, the blueprint's
+                # content test_recording_blueprint's, and another software-rendered load costs a minute
+                page.locator(f'#recordings tr[data-name="{thesis}"] button.open-rerun').click()
+                link = page.locator("#rerun-open a", has_text=thesis)
+                link.wait_for(state="visible", timeout=120_000)
+                viewer.goto(link.get_attribute("href"))
+                viewer.bring_to_front()
+                drawn(viewer, shots / "rerun-blueprint-king-louie.png")
 
             # both runs in rerun, on a shared timeline
             page.locator("#compare-open").click()
@@ -193,5 +201,5 @@ def test_operator_compares_the_thesis_weights_with_tuned_ones(chromium, start_se
             page.close()
         assert not any(p.name.startswith("compare-") for p in tmp_path.iterdir())  # not in the recordings folder
         assert served.interrupt() == 0, served.output()
-    for name in SHOTS:
+    for name in SHOTS if for_the_docs() else ("recordings-compare.png", "rerun-compare.png"):
         assert (shots / name).stat().st_size > 50_000, name
