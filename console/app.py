@@ -45,8 +45,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, create_model
 
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains
+from controllers.catalog import LIVE_MODES
 from controllers.goals import MAX_SCRIPT_CHARS, MAX_SCRIPT_LINES, MIN_CYCLE_S, GoalScript
-from plant import LB_KG
+from plant import LB_KG, PLANT_NAMES
 
 from console.control import (
     AdaptiveInactiveError,
@@ -87,6 +88,7 @@ logger = logging.getLogger(__name__)
 _ESTOP_WAIT_S = 5.0  # how long POST /api/estop waits for the loop to take it (it takes it within a tick)
 
 _WEB_MEDIA_TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
+_MODE_ENUM = {"enum": list(LIVE_MODES)}  # a mode field's values in the OpenAPI document (validated by the runtime)
 
 
 class HealthResponse(BaseModel):
@@ -97,7 +99,8 @@ class HealthResponse(BaseModel):
     overruns: int = Field(description="ticks in which the loop dropped a backlog")
     t_s: float = Field(description="simulated time, s")
     viser_url: str | None = Field(description="URL of the viser 3D view")
-    controller: str = Field(description='the control mode: "open-loop" or a controller name')
+    controller: str = Field(description='the control mode: "open-loop" or a controller name',
+                            json_schema_extra=_MODE_ENUM)
     control_rate_hz: float = Field(description="control ticks per wall second over the last second (0 in open loop)")
     estop: bool = Field(False, description="whether the emergency stop is engaged (latched until cleared)")
     loop_fault: str | None = Field(
@@ -134,7 +137,8 @@ class StateResponse(BaseModel):
     payload_kg: float
     faults: list[str] = Field(description="names of plant.interface.Fault flags")
     q_goal_rad: list[float | None] = Field(description="the goal the controller follows now, rad")
-    controller: str = Field(description='the control mode: "open-loop" or a controller name')
+    controller: str = Field(description='the control mode: "open-loop" or a controller name',
+                            json_schema_extra=_MODE_ENUM)
     step_time_us: float | None = Field(description="wall time of the last controller step, us (null in open loop)")
     adaptive_law: str | None = Field(
         None, description='the adaptive law that runs ("none", "mrac-mpc", ...); null without an adaptive controller'
@@ -171,7 +175,7 @@ class PlantResponse(BaseModel):
 
 class PlantRequest(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"name": "grub"}]})
-    name: str = Field(description="plant name, see GET /api/plants")
+    name: str = Field(description="plant name, see GET /api/plants", json_schema_extra={"enum": list(PLANT_NAMES)})
 
 
 class PayloadRequest(BaseModel):
@@ -199,13 +203,13 @@ class CommandResponse(BaseModel):
 class ControllerRequest(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"name": "ct-mpc"}, {"name": "mrac-mpc"}]})
     name: str = Field(
-        description='"open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator", "mrac-mpc", "mrac-direct", '
-        '"composite-mpc" (and on the Grub "ls-mpc", "rls-mpc", "mhe-mpc"); see GET /api/controllers'
+        description="a control mode (controllers.catalog; the Grub's inertia estimators on the Grub only); "
+        "see GET /api/controllers for the running plant's", json_schema_extra=_MODE_ENUM,
     )
 
 
 class ControllerResponse(BaseModel):
-    name: str = Field(description="the mode asked for last")
+    name: str = Field(description="the mode asked for last", json_schema_extra=_MODE_ENUM)
     active: str = Field(description="the mode the loop runs now (follows name within a tick)")
     known: list[str] = Field(description="the modes PUT /api/controller accepts")
     rate_hz: float = Field(description="control rate asked for (300 Hz pneumatic, 200 Hz Baxter)")
@@ -264,7 +268,7 @@ AdaptiveGainsPatch = create_model(
 
 class LawRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"law": "composite-mpc"}]})
-    law: str = Field(description=f"one of {', '.join(ADAPTIVE_LAWS)}")
+    law: str = Field(description=f"one of {', '.join(ADAPTIVE_LAWS)}", json_schema_extra={"enum": list(ADAPTIVE_LAWS)})
 
 
 class AdaptiveResponse(BaseModel):

@@ -36,15 +36,13 @@ import os
 import sys
 from collections.abc import Sequence
 
+from controllers.catalog import LIVE_MODES
+
 __all__ = ["main", "build_parser"]
 
 PLANT_CHOICES = ("grub", "king-louie", "baxter")  # plant.PLANT_NAMES, without importing numpy yet
 RECORD_RATE_CHOICES = ("control", "physics")  # console.recorder.RECORD_RATES, the same way
-# console.control.CONTROL_MODES, without importing numpy yet (a test checks they agree)
-CONTROLLER_CHOICES = (
-    "open-loop", "ct-mpc", "fs-mpc", "ts-mpc", "integrator", "mrac-mpc", "mrac-direct", "composite-mpc",
-    "ls-mpc", "rls-mpc", "mhe-mpc",
-)
+CONTROLLER_CHOICES = LIVE_MODES  # the console's modes, from the catalog (standard library only)
 
 
 SWITCH_INTERVAL_S = 0.001

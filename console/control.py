@@ -58,6 +58,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains, AdaptiveMPC
+from controllers.catalog import ADAPTIVE_NAMES, CONTROLLERS, LIVE_MODES, OPEN_LOOP, modes_for
 from controllers.gains import ImpedanceMPCWeights, MPCWeights, PressureMPCWeights, default_weights
 from controllers.goals import GoalEvent, SineTrajectory
 from controllers.inertia import EstimatingMPC
@@ -105,19 +106,15 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-OPEN_LOOP = "open-loop"
-"""The mode without a controller: the operator's slider pressures or q_des are held."""
 DEFAULT_MODE = "ct-mpc"
 """The mode the console starts in."""
-ADAPTIVE_MODES: tuple[str, ...] = ("mrac-mpc", "mrac-direct", "composite-mpc")
+ADAPTIVE_MODES: tuple[str, ...] = ADAPTIVE_NAMES
 """The adaptive modes (thesis Sec 4.2; on CT-MPC, on every plant); each is also the name of its law."""
-GRUB_ONLY_MODES: tuple[str, ...] = ("ls-mpc", "rls-mpc", "mhe-mpc")
+GRUB_ONLY_MODES: tuple[str, ...] = tuple(c.name for c in CONTROLLERS if c.live and c.plants == ("grub",))
 """CT-MPC with the Grub's inertia estimated online (Eq 4.1-4.7): a 1-DoF regression, the Grub only."""
-CONTROL_MODES: tuple[str, ...] = (
-    (OPEN_LOOP, "ct-mpc", "fs-mpc", "ts-mpc", "integrator") + ADAPTIVE_MODES + GRUB_ONLY_MODES
-)
-"""Every mode the live console knows (controller names of DESIGN.md, plus open-loop); a plant
-offers :func:`control_modes` of them."""
+CONTROL_MODES: tuple[str, ...] = LIVE_MODES
+"""Every mode the live console knows (:data:`controllers.catalog.LIVE_MODES`: open-loop and the
+catalog's live controllers); a plant offers :func:`control_modes` of them."""
 
 # Repeated faults are logged at most this often (a broken controller at 300 Hz would flood the log).
 _FAULT_LOG_PERIOD_S = 5.0
@@ -146,11 +143,9 @@ class AdaptiveInactiveError(RuntimeError):
 
 
 def control_modes(plant: str | None = None) -> tuple[str, ...]:
-    """The modes offered on ``plant`` (all of :data:`CONTROL_MODES` for the Grub or None;
-    the others lack the Grub's inertia estimators)."""
-    if plant is None or plant == "grub":
-        return CONTROL_MODES
-    return tuple(m for m in CONTROL_MODES if m not in GRUB_ONLY_MODES)
+    """The modes offered on ``plant`` (:func:`controllers.catalog.modes_for`: all of
+    :data:`CONTROL_MODES` for the Grub or None; the others lack the Grub's inertia estimators)."""
+    return modes_for(plant)
 
 
 def validate_mode(name: str, plant: str | None = None) -> str:

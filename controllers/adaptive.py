@@ -59,6 +59,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from controllers.catalog import ADAPTIVE_NAMES
 from controllers.linearization import FixedStateModel, LinearModel, joint_indices
 from controllers.mpc import ControlOutput, LinearizedMPC
 from controllers.regressor import Regressor, default_layout, prediction_layout
@@ -75,7 +76,8 @@ __all__ = [
     "rls_update",
 ]
 
-ADAPTIVE_LAWS: tuple[str, ...] = ("none", "mrac-mpc", "mrac-direct", "composite-mpc")
+ADAPTIVE_LAWS: tuple[str, ...] = ("none",) + ADAPTIVE_NAMES
+"""The laws an adaptive controller can run: each adaptive controller's (:mod:`controllers.catalog`), or none."""
 _TARGET_EVERY = 10  # ticks between two pressure-target solves of the composite law (same goal)
 
 Gain = Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)]

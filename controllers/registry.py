@@ -1,11 +1,10 @@
 """Controllers by name: what experiments, the bench and the console build.
 
-Names are a contract (docs/architecture.md, "Contracts"): ``ts-mpc``, ``fs-mpc``, ``ct-mpc``,
-``integrator``, ``nl-ctl``, the adaptive ``mrac-mpc`` (Eq 4.8-4.12),
-``mrac-direct`` (Eq 4.13) and ``composite-mpc`` (ours), all three on CT-MPC
-(:mod:`controllers.adaptive`), and CT-MPC with the Grub's inertia estimated
-online, ``ls-mpc``, ``rls-mpc``, ``mhe-mpc`` (Eq 4.2-4.7,
-:mod:`controllers.inertia`). Every controller offers ``reset(u_applied)``,
+The names, and what each is, are :mod:`controllers.catalog`'s: the MPCs on the three
+linearizations, ``integrator``, ``nl-ctl``, the adaptive ``mrac-mpc``, ``mrac-direct`` and
+``composite-mpc`` on CT-MPC (:mod:`controllers.adaptive`), and CT-MPC with the Grub's inertia
+estimated online, ``ls-mpc``, ``rls-mpc``, ``mhe-mpc`` (:mod:`controllers.inertia`). This
+module builds them. Every controller offers ``reset(u_applied)``,
 ``step(x, q_goal_rad) -> ControlOutput``, ``set_weights(weights)``, a
 ``failures`` count and its nominal ``model``.
 """
@@ -17,6 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from controllers.adaptive import AdaptiveGains, AdaptiveMPC
+from controllers.catalog import ADAPTIVE_NAMES, CONTROLLER_NAMES, ESTIMATOR_NAMES
 from controllers.gains import MPCWeights
 from controllers.inertia import EstimatingMPC, LeastSquares, MovingHorizon, RecursiveLeastSquares
 from controllers.integrator import IntegratorGains, IntegratorMPC
@@ -27,11 +27,6 @@ from plant.model import ArmModel
 __all__ = ["CONTROLLER_NAMES", "make_controller"]
 
 _MPC_METHOD = {"ts-mpc": "ts", "fs-mpc": "fs", "ct-mpc": "ct"}
-ADAPTIVE_NAMES: tuple[str, ...] = ("mrac-mpc", "mrac-direct", "composite-mpc")
-ESTIMATOR_NAMES: tuple[str, ...] = ("ls-mpc", "rls-mpc", "mhe-mpc")
-CONTROLLER_NAMES: tuple[str, ...] = (
-    ("ts-mpc", "fs-mpc", "ct-mpc", "integrator", "nl-ctl") + ADAPTIVE_NAMES + ESTIMATOR_NAMES
-)
 _NL_CTL_OPTIONS = ("max_iterations", "substeps", "tolerance")
 _ESTIMATOR_OPTIONS = {
     "ls-mpc": (LeastSquares, ("min_excitation",)),

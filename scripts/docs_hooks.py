@@ -10,7 +10,7 @@ nothing here can silently go stale:
 - ``results SLUG``: one results table, from ``docs/results/SLUG.json`` (:mod:`scripts.results`);
 - ``experiments``: the shipped experiments, from their TOML files;
 - ``plants`` and ``control-modes``: the catalog of plants (``plant.PLANT_NAMES``) and of the
-  console's control modes (``console.control.CONTROL_MODES``);
+  controllers (``controllers.catalog.CONTROLLERS``);
 - ``cli``: every ``softarm`` subcommand's ``--help``, from the argument parser.
 
 Everything is computed from the checkout: the build fetches nothing.
@@ -233,15 +233,19 @@ def render_plants() -> str:
 
 
 def render_control_modes() -> str:
-    """The console's control modes (``console.control.CONTROL_MODES``) and the plants that offer each."""
+    """The controllers of :mod:`controllers.catalog`: what each is, where the thesis defines it, the
+    plants that offer it in the console (``nl-ctl``: experiments only)."""
     import plant
-    from console.control import CONTROL_MODES, control_modes
+    from controllers.catalog import CONTROLLERS, OPEN_LOOP, modes_for
 
-    offered = {name: set(control_modes(name)) for name in plant.PLANT_NAMES}
-    lines = ["| mode | plants |", "|---|---|"]
-    for mode in CONTROL_MODES:
-        where = [p for p in plant.PLANT_NAMES if mode in offered[p]]
-        lines.append(f"| `{mode}` | {'all' if len(where) == len(plant.PLANT_NAMES) else ', '.join(where)} |")
+    offered = {name: set(modes_for(name)) for name in plant.PLANT_NAMES}
+    lines = ["| mode | what | thesis | console on |", "|---|---|---|---|",
+             f"| `{OPEN_LOOP}` | no controller: the operator's slider inputs are held | | all |"]
+    for c in CONTROLLERS:
+        where = [p for p in plant.PLANT_NAMES if c.name in offered[p]]
+        shown = ("experiments only" if not where else
+                 "all" if len(where) == len(plant.PLANT_NAMES) else ", ".join(where))
+        lines.append(f"| `{c.name}` | {c.summary} | {c.thesis} | {shown} |")
     return "\n".join(lines) + "\n"
 
 

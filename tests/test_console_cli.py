@@ -8,6 +8,8 @@ import subprocess
 import sys
 import urllib.request
 
+import pytest
+
 from conftest import REPO_ROOT, free_port, get_json, port_is_free
 from console.cli import build_parser
 
@@ -83,12 +85,13 @@ def test_unknown_plant_is_refused_by_the_cli() -> None:
     assert "pr2" in result.stderr and "king-louie" in result.stderr
 
 
-def test_the_cli_offers_the_console_s_controller_modes() -> None:
-    from console.cli import CONTROLLER_CHOICES
-    from console.control import CONTROL_MODES, DEFAULT_MODE
+def test_the_cli_offers_the_console_s_controller_modes_and_starts_on_ct_mpc() -> None:
+    from console.control import DEFAULT_MODE
 
-    assert CONTROLLER_CHOICES == CONTROL_MODES
-    assert build_parser().parse_args(["serve"]).controller == DEFAULT_MODE == "ct-mpc"
+    serve = build_parser().parse_args(["serve"])
+    assert serve.controller == DEFAULT_MODE == "ct-mpc"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--controller", "nl-ctl"])  # experiments only: slower than a period
 
 
 def test_the_cli_s_plant_and_record_rate_choices_are_the_catalog_s() -> None:

@@ -34,12 +34,13 @@ from console.loop.core import control_ticks
 from console.recording import RunArrays, write_run_recording
 from controllers import linearization as lin
 from controllers.adaptive import AdaptiveGains, AdaptiveMPC
+from controllers.catalog import ADAPTIVE_NAMES
 from controllers.inertia import EstimatingMPC
 from controllers.theta import ThetaFileError, load_theta, save_theta
 from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_weights
 from controllers.goals import SineTrajectory, StepSequence
 from controllers.metrics import rms_error_deg, step_metrics
-from controllers.registry import ADAPTIVE_NAMES, make_controller
+from controllers.registry import make_controller
 from plant.impedance import ImpedanceArm
 from plant.integrators import rk4_step
 from plant.simulator import SimConfig, SimulatedPlant, make_simulated_plant
