@@ -37,10 +37,11 @@ import sys
 from collections.abc import Sequence
 
 from controllers.catalog import LIVE_MODES
+from plant.names import PLANT_NAMES
 
 __all__ = ["main", "build_parser"]
 
-PLANT_CHOICES = ("grub", "king-louie", "baxter")  # plant.PLANT_NAMES, without importing numpy yet
+PLANT_CHOICES = PLANT_NAMES  # the catalog's plants (plant.names: standard library only)
 RECORD_RATE_CHOICES = ("control", "physics")  # console.recorder.RECORD_RATES, the same way
 CONTROLLER_CHOICES = LIVE_MODES  # the console's modes, from the catalog (standard library only)
 

@@ -11,36 +11,47 @@ I/O; knows nothing of controllers.
     (4, 16)
 """
 
-from plant.catalog import (
-    LB_KG,
-    PLANT_NAMES,
-    UnknownPlantError,
-    baxter_urdf_path,
-    load_model,
-    urdf_package_root,
-)
-from plant.impedance import ImpedanceArm, ImpedanceParams
-from plant.interface import Command, Fault, InputKind, Measurement, Plant, PlantInfo, WriteStatus
-from plant.model import ArmModel
-from plant.pneumatic import PneumaticArm, PneumaticParams
+from __future__ import annotations
 
-__all__ = [
-    "LB_KG",
-    "PLANT_NAMES",
-    "UnknownPlantError",
-    "load_model",
-    "baxter_urdf_path",
-    "urdf_package_root",
-    "ArmModel",
-    "PneumaticArm",
-    "PneumaticParams",
-    "ImpedanceArm",
-    "ImpedanceParams",
-    "Command",
-    "Fault",
-    "InputKind",
-    "Measurement",
-    "Plant",
-    "PlantInfo",
-    "WriteStatus",
-]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from plant.names import PLANT_NAMES
+
+if TYPE_CHECKING:  # what the lazy attributes below are, for type checkers and IDEs
+    from plant.catalog import LB_KG, UnknownPlantError, baxter_urdf_path, load_model, urdf_package_root
+    from plant.impedance import ImpedanceArm, ImpedanceParams
+    from plant.interface import Command, Fault, InputKind, Measurement, Plant, PlantInfo, WriteStatus
+    from plant.model import ArmModel
+    from plant.pneumatic import PneumaticArm, PneumaticParams
+
+_LAZY = {
+    "plant.catalog": ("LB_KG", "UnknownPlantError", "load_model", "baxter_urdf_path", "urdf_package_root"),
+    "plant.model": ("ArmModel",),
+    "plant.pneumatic": ("PneumaticArm", "PneumaticParams"),
+    "plant.impedance": ("ImpedanceArm", "ImpedanceParams"),
+    "plant.interface": ("Command", "Fault", "InputKind", "Measurement", "Plant", "PlantInfo", "WriteStatus"),
+}
+_HOME = {name: module for module, names in _LAZY.items() for name in names}
+
+__all__ = ["PLANT_NAMES", *_HOME]
+
+
+def __getattr__(name: str) -> Any:
+    """The package's names load their module on first use (PEP 562): ``import plant`` and
+    :mod:`plant.names` stay free of numpy and Pinocchio until a model is asked for. A submodule
+    (``plant.simulator``) is imported the same way."""
+    module = _HOME.get(name)
+    if name.startswith("__"):  # dunders (doctest's __test__, ...) are never submodules
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    if module is not None:
+        value = getattr(importlib.import_module(module), name)
+    else:
+        try:
+            value = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value

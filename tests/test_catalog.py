@@ -1,4 +1,5 @@
-"""The one catalog of controllers (controllers.catalog) and the import direction of the layers."""
+"""The one catalog of controllers (controllers.catalog), the one list of plants (plant.names) and the import
+direction of the layers."""
 
 from __future__ import annotations
 
@@ -50,9 +51,9 @@ def test_an_unknown_name_is_refused_with_the_known_ones() -> None:
     assert entry("mrac-direct").family == "adaptive"
 
 
-def test_the_catalog_and_the_cli_need_no_numpy() -> None:
+def test_the_catalogs_and_the_cli_need_no_numpy() -> None:
     """``softarm --help`` lists the choices without loading the numerical stack."""
-    code = "import sys, controllers.catalog, console.cli; print('numpy' in sys.modules)"
+    code = "import sys, plant, plant.names, controllers.catalog, console.cli; print('numpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
 

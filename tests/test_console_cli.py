@@ -94,13 +94,11 @@ def test_the_cli_offers_the_console_s_controller_modes_and_starts_on_ct_mpc() ->
         build_parser().parse_args(["serve", "--controller", "nl-ctl"])  # experiments only: slower than a period
 
 
-def test_the_cli_s_plant_and_record_rate_choices_are_the_catalog_s() -> None:
-    from console.cli import PLANT_CHOICES, RECORD_RATE_CHOICES
+def test_the_cli_s_record_rate_choices_are_the_recorder_s() -> None:
+    from console.cli import RECORD_RATE_CHOICES
     from console.recorder import RECORD_RATES
-    from plant import PLANT_NAMES
 
-    assert PLANT_CHOICES == tuple(PLANT_NAMES)  # typed there to keep `softarm --help` free of numpy
-    assert RECORD_RATE_CHOICES == RECORD_RATES
+    assert RECORD_RATE_CHOICES == RECORD_RATES  # typed there to keep `softarm --help` free of numpy
 
 
 def test_unknown_controller_is_refused_by_the_cli() -> None:

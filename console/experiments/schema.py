@@ -18,6 +18,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from plant.names import PLANT_NAMES
+
 from console.api_common import StrictBool, StrictInt, StrictNumber, error_text
 
 __all__ = [
@@ -55,7 +57,7 @@ class _Section(BaseModel):
 class PlantSection(_Section):
     """The true (simulated) plant and how it differs from the nominal model."""
 
-    name: Literal["grub", "king-louie", "baxter"]
+    name: Literal[PLANT_NAMES]
     payload_kg: NonNegative = 0.0
     payload_location: Literal["com", "end"] | None = None
     joints: tuple[str, ...] | None = None  # keep a sub-arm (URDF joint names)

@@ -36,6 +36,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
+from plant.names import PLANT_NAMES
+
 __all__ = [
     "ChamberPair",
     "ChamberMapping",
@@ -208,7 +210,7 @@ class HardwareConfig(_Strict):
     (pneumatic: ``safe_state = "vent"``, ``max_pressure_kpa = u_max``,
     ``max_pressure_rate_kpa_s = 1000``; Baxter: ``safe_state = "hold"``)."""
 
-    plant: Literal["grub", "king-louie", "baxter"] = Field(description="which plant this robot is")
+    plant: Literal[PLANT_NAMES] = Field(description="which plant this robot is")
     rosbridge: Rosbridge = Field(default_factory=Rosbridge)
     topics: Topics
     calibration: PressureCalibration | None = None
