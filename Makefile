@@ -13,9 +13,11 @@ STAMP_RUN  := $(VENV)/.installed-run
 STAMP_TEST := $(VENV)/.installed-test
 STAMP_DOCS := $(VENV)/.installed-docs
 PLANT ?= king-louie
-# The suite runs on this many pytest-xdist workers: each file's tests on one worker, the tests
-# marked browser or realtime one after the other (tests/conftest.py); TEST_WORKERS=0: in one process.
-TEST_WORKERS ?= 2
+# TEST_WORKERS=2 runs the suite on two pytest-xdist workers: each file's tests on one worker, the
+# tests marked browser or realtime one after the other (tests/conftest.py). One process by default:
+# a few tests still run the loop on the wall clock, and the other worker's load can make them miss.
+TEST_WORKERS ?= 0
+XDIST = $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadgroup)
 
 .PHONY: serve test docs screenshots results install install-test install-docs chromium lock clean
 
@@ -23,7 +25,7 @@ serve: install
 	$(BIN)/softarm serve --plant $(PLANT)
 
 test: install-test chromium
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) $(PYTEST_ARGS)
 
 # The documentation, strict (a broken link, a missing page or a docstring griffe cannot read
 # fails), into site/. Nothing is fetched: the HTTP API page comes from the app's OpenAPI

@@ -53,7 +53,7 @@ class SimRuntime(Runtime):
 ONE_AT_A_TIME = ("browser", "realtime")
 """The markers of the tests that want the machine to themselves: Chromium rendering in software
 (about a core each), and the loop on the wall clock against its loads. On pytest-xdist's workers
-(``make test``: ``-n 2 --dist loadgroup``) they run one after the other on one worker while the
+(``make test TEST_WORKERS=2``: ``-n 2 --dist loadgroup``) they run one after the other on one worker while the
 other worker takes the rest."""
 
 

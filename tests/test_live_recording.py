@@ -322,7 +322,7 @@ def test_no_rerun_call_runs_on_the_loop_thread(tmp_path: Path, monkeypatch) -> N
 
 
 def test_live_metrics_equal_the_metrics_recomputed_from_the_file(tmp_path: Path) -> None:
-    with Runtime("grub", warm_up=False, record=True, recordings_dir=tmp_path) as rt:
+    with SimRuntime("grub", warm_up=False, record=True, recordings_dir=tmp_path) as rt:  # every tick on time
         rt.start_goal("steps", steps_goal(rt, amplitude_deg=20.0, hold_s=1.0), repeat=True)
         wait_until(lambda: (m := rt.recorder.live_metrics()) and m["duration_s"] > 3.0, "3 s of steps")
         name = rt.recorder.current_name()
