@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from controllers.metrics import LINK_METRIC_NAMES, metric_heading, rms_error_deg, step_metrics
+
 from console.recording_layout import (
     COMMAND, DEADLINE_MISSES, EVENTS, FALLBACKS, GOAL, INERTIA, META_RUN, OMEGA, P_MINUS, P_PLUS, Q, Q_REF, QD,
     QP_TIME, SERIES_BY_ENTITY, STEP_TIME, THETA, TIMELINE, RecordingContents,
@@ -347,8 +349,6 @@ def series_metrics(t_ns: np.ndarray, q_deg: np.ndarray, goal_deg: np.ndarray, jo
 
     Returns ``{"goal_kind", "links", "joints"}``: ``links`` as :func:`recording_metrics`
     documents, ``joints`` the RMS of goal - q of every joint by name (deg; a steady goal too)."""
-    from controllers.metrics import rms_error_deg, step_metrics
-
     t_ns = np.asarray(t_ns, dtype=np.int64)
     q_deg = np.asarray(q_deg, dtype=float).reshape(len(t_ns), -1)
     goal_deg = np.asarray(goal_deg, dtype=float).reshape(len(t_ns), -1)
@@ -464,9 +464,7 @@ def _side(path: Path, read: _Read) -> dict:
             **metrics, "timing": _timing_of(read), "events": counts, "metrics_error": error}
 
 
-_LINK_METRICS = (("rms_error_deg", "RMS error [deg]"), ("goal_error_deg", "q_goal error [deg]"),
-                 ("rise_time_90_s", "rise 90% [s]"), ("rise_time_95_s", "rise 95% [s]"),
-                 ("settling_time_5pct_s", "settling 5% [s]"), ("overshoot_pct", "overshoot [%]"))
+_LINK_METRICS = tuple((name, metric_heading(name, "[]")) for name in LINK_METRIC_NAMES)
 
 
 def compare_recordings(a: Path, b: Path) -> dict:

@@ -32,14 +32,16 @@ goal) these ratios measure noise, so such segments are left out and counted.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = [
+    "LINK_METRIC_NAMES",
     "MIN_STEP_RAD",
     "LinkMetrics",
+    "metric_heading",
     "SegmentMetrics",
     "rise_time_s",
     "rms_error_deg",
@@ -104,6 +106,18 @@ class LinkMetrics:
     def as_dict(self) -> dict[str, float | int | None]:
         """The fields as plain Python numbers, NaN as None (strict JSON has no NaN)."""
         return {k: None if isinstance(v, float) and np.isnan(v) else v for k, v in asdict(self).items()}
+
+
+LINK_METRIC_NAMES: tuple[str, ...] = tuple(f.name for f in fields(LinkMetrics) if not f.name.startswith("n_"))
+"""The per-link metrics, in table order: :class:`LinkMetrics`' metric fields, the metrics.json keys."""
+_LABELS = {"rms_error_deg": "RMS error", "goal_error_deg": "q_goal error", "rise_time_90_s": "rise 90%",
+           "rise_time_95_s": "rise 95%", "settling_time_5pct_s": "settling 5%", "overshoot_pct": "overshoot"}
+_UNITS = {"deg": "deg", "s": "s", "pct": "%"}
+
+
+def metric_heading(name: str, brackets: str = "()") -> str:
+    """A per-link metric's column heading, its unit in ``brackets``: ``"RMS error (deg)"``."""
+    return f"{_LABELS[name]} {brackets[0]}{_UNITS[name.rsplit('_', 1)[1]]}{brackets[1]}"
 
 
 def rms_error_deg(q_rad: ArrayLike, q_goal_rad: ArrayLike) -> np.ndarray:

@@ -29,18 +29,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from controllers.metrics import LINK_METRIC_NAMES, metric_heading
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SUMMARY_DIR = REPO_ROOT / "docs" / "results"
 """Where the committed summaries live (one ``<slug>.json`` per entry of :data:`RESULTS`)."""
 RUNS_DIR = REPO_ROOT / "recordings" / "experiments"
 """Where the experiments' outputs go (``<slug>/metrics.json``; not committed)."""
 
-METRICS: tuple[tuple[str, str], ...] = (
-    ("rms_error_deg", "RMS error (deg)"),
-    ("goal_error_deg", "q_goal error (deg)"),
-    ("rise_time_95_s", "rise 95 % (s)"),
-    ("settling_time_5pct_s", "settling 5 % (s)"),
-    ("overshoot_pct", "overshoot (%)"),
+METRICS: tuple[tuple[str, str], ...] = tuple(
+    (name, metric_heading(name)) for name in LINK_METRIC_NAMES if name != "rise_time_90_s"
 )
 """The per-link metrics the docs' tables show (keys of metrics.json), with their column heads."""
 

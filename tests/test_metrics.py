@@ -280,3 +280,19 @@ def test_helpers_measure_from_the_given_step_time() -> None:
 def test_bad_inputs_are_refused_by_name(call, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_the_metric_names_are_the_link_metrics_fields_and_every_table_heads_them() -> None:
+    """One list: the metrics type's fields are metrics.json's keys, and every table's columns come
+    from it (a metric added to LinkMetrics needs only its label)."""
+    from console.experiments.runner import _COLUMNS
+    from console.recording import _LINK_METRICS
+    from console.tuning.space import LINK_METRICS
+    from controllers.metrics import LINK_METRIC_NAMES, LinkMetrics, metric_heading
+
+    assert LINK_METRIC_NAMES == ("rms_error_deg", "goal_error_deg", "rise_time_90_s", "rise_time_95_s",
+                                 "settling_time_5pct_s", "overshoot_pct")  # metrics.json's (a contract)
+    assert set(LINK_METRIC_NAMES) < set(LinkMetrics.__dataclass_fields__)
+    assert LINK_METRICS == LINK_METRIC_NAMES
+    assert [n for n, _h in _COLUMNS] == [n for n, _h in _LINK_METRICS] == list(LINK_METRIC_NAMES)
+    assert metric_heading("overshoot_pct") == "overshoot (%)" and metric_heading("rms_error_deg", "[]") == "RMS error [deg]"

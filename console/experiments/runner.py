@@ -39,7 +39,7 @@ from controllers.inertia import EstimatingMPC
 from controllers.theta import ThetaFileError, load_theta, save_theta
 from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_weights
 from controllers.goals import SineTrajectory, StepSequence
-from controllers.metrics import rms_error_deg, step_metrics
+from controllers.metrics import LINK_METRIC_NAMES, metric_heading, rms_error_deg, step_metrics
 from controllers.registry import make_controller
 from plant.impedance import ImpedanceArm
 from plant.integrators import rk4_step
@@ -658,14 +658,7 @@ def _slug(label: str) -> str:
 
 # -- the table ---------------------------------------------------------------------------------
 
-_COLUMNS = (
-    ("rms_error_deg", "RMS (deg)"),
-    ("goal_error_deg", "q_goal err (deg)"),
-    ("rise_time_90_s", "rise 90% (s)"),
-    ("rise_time_95_s", "rise 95% (s)"),
-    ("settling_time_5pct_s", "settle 5% (s)"),
-    ("overshoot_pct", "overshoot (%)"),
-)
+_COLUMNS = tuple((name, metric_heading(name)) for name in LINK_METRIC_NAMES)
 
 
 def _fmt(v: Any) -> str:

@@ -48,6 +48,8 @@ from typing import Any, Literal
 
 from pydantic import ValidationError
 
+from controllers.metrics import LINK_METRIC_NAMES
+
 from console.experiments.schema import (
     Experiment,
     ExperimentError,
@@ -59,9 +61,8 @@ from console.experiments.schema import (
 
 __all__ = ["Param", "Objective", "Robust", "TuneSpace", "SpaceError", "load_space", "LINK_METRICS", "RUN_METRICS"]
 
-LINK_METRICS = ("rms_error_deg", "goal_error_deg", "rise_time_90_s", "rise_time_95_s", "settling_time_5pct_s",
-                "overshoot_pct")
-"""Per-link metrics of metrics.json (DESIGN.md)."""
+LINK_METRICS = LINK_METRIC_NAMES
+"""Per-link metrics of metrics.json (:data:`controllers.metrics.LINK_METRIC_NAMES`)."""
 RUN_METRICS = ("solve_time_us.median", "solve_time_us.p99", "solve_time_us.max", "solver_failures")
 """Per-run metrics of metrics.json."""
 _CONSTRAINT = re.compile(r"^\s*([a-z0-9_.]+)\s*(<=|<|>=|>)\s*([-+0-9.eE]+)\s*$")
