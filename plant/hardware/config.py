@@ -39,6 +39,7 @@ from pydantic_core import PydanticCustomError
 from plant.names import PLANT_NAMES
 
 __all__ = [
+    "same_ros_type",
     "ChamberPair",
     "ChamberMapping",
     "HardwareConfig",
@@ -54,6 +55,12 @@ __all__ = [
     "load_hardware_config",
     "parse_hardware_config",
 ]
+
+
+def same_ros_type(a: str, b: str) -> bool:
+    """Whether two message type names name one type: ROS 1 and ROS 2 spell them differently
+    (``std_msgs/String``, ``std_msgs/msg/String``)."""
+    return a.replace("/msg/", "/") == b.replace("/msg/", "/")
 
 PSI_KPA = 6.894757  # one psi, kPa (the examples' calibrations are in psi per raw unit times this)
 

@@ -61,6 +61,8 @@ from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
+from plant.hardware.config import same_ros_type
+from plant.hardware.kinematics import matrix_from_quat
 from plant.interface import Command, InputKind
 from plant.simulator import SimConfig, SimulatedPlant
 
@@ -187,15 +189,6 @@ class _Client:
 
 
 # -- message helpers ------------------------------------------------------------------
-def _quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
-    x, y, z, w = (float(v) for v in quat_xyzw)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def _nan_like(value: Any) -> Any:
     """``value`` with every number replaced by NaN (strings and ints of headers kept)."""
     if isinstance(value, dict):
@@ -828,7 +821,7 @@ class HardwareEmulator:
     def _op_advertise(self, client: _Client, message: dict) -> None:
         topic, type_ = _need_str(message, "topic"), _need_str(message, "type")
         known = self._known_type(topic)
-        if known is not None and not _same_type(known, type_):
+        if known is not None and not same_ros_type(known, type_):
             raise _ProtocolError(f"{topic} is of type {known}, not {type_}")
         if topic in self._sensor_topics:
             raise _ProtocolError(f"{topic} is published by the robot; it takes no other publisher")
@@ -845,7 +838,7 @@ class HardwareEmulator:
         known = self._known_type(topic)
         if known is None and not type_:
             raise _ProtocolError(f"cannot infer the type of {topic}: give 'type'")
-        if known is not None and type_ and not _same_type(known, type_):
+        if known is not None and type_ and not same_ros_type(known, type_):
             raise _ProtocolError(f"{topic} is of type {known}, not {type_}")
         compression = message.get("compression") or "none"
         if compression != "none":
@@ -1172,7 +1165,7 @@ class HardwareEmulator:
         # imu: orientation from the kinematics; angular velocity = R^T (dR/dq qd) in the
         # sensor frame; linear acceleration quasi-static (gravity only, link accelerations
         # left out): what an accelerometer at rest reads, +g up.
-        rot = _quat_to_matrix(quat)
+        rot = matrix_from_quat(quat)
         omega = np.zeros(3)
         eps = 1e-6
         for j, qd in enumerate(sample.qd_rad_s):
@@ -1180,7 +1173,7 @@ class HardwareEmulator:
                 continue
             q2 = np.array(sample.q_rad, dtype=float)
             q2[j] += eps
-            rot2 = _quat_to_matrix(np.asarray(self._kinematics.poses(q2)[topic.sensor][1], dtype=float))
+            rot2 = matrix_from_quat(np.asarray(self._kinematics.poses(q2)[topic.sensor][1], dtype=float))
             skew = rot.T @ (rot2 - rot) / eps
             omega += qd * np.array([skew[2, 1] - skew[1, 2], skew[0, 2] - skew[2, 0], skew[1, 0] - skew[0, 1]]) / 2
         accel = rot.T @ np.array([0.0, 0.0, _GRAVITY_M_S2])
@@ -1206,7 +1199,3 @@ def _need_str(message: dict, key: str) -> str:
     return value
 
 
-def _same_type(a: str, b: str) -> bool:
-    """ROS 1 and ROS 2 spell message types differently (``std_msgs/String`` and
-    ``std_msgs/msg/String``); both name the same type."""
-    return a.replace("/msg/", "/") == b.replace("/msg/", "/")

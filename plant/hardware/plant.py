@@ -71,7 +71,7 @@ from typing import Any, Callable
 import numpy as np
 
 from plant.catalog import load_model
-from plant.hardware.config import HardwareConfig
+from plant.hardware.config import HardwareConfig, same_ros_type
 from plant.hardware.kinematics import SensorKinematics, VelocityFilter, ZeroCalibration, matrix_from_quat
 from plant.hardware.watchdog import Cause, Watchdog, WatchdogLimits
 from plant.interface import Command, Fault, InputKind, Measurement, PlantInfo, WriteStatus
@@ -103,11 +103,6 @@ _FAULT_OF_KIND = {
 def fault_of(cause: Cause) -> Fault:
     """The :class:`Fault` flag a watchdog cause shows as."""
     return _FAULT_OF_KIND[cause.kind]
-
-
-def _same_type(a: str, b: str) -> bool:
-    """ROS 1 and ROS 2 spellings of one type (``std_msgs/String``, ``std_msgs/msg/String``)."""
-    return a.replace("/msg/", "/") == b.replace("/msg/", "/")
 
 
 def _stamp_s(msg: dict) -> float | None:
@@ -320,7 +315,7 @@ class HardwarePlant:
                     actual = ros.get_topic_type(name)
                 except Exception as err:  # noqa: BLE001
                     raise HardwareError(f"{self.url}: cannot read the type of {name}: {err}") from None
-                if not _same_type(str(actual), type_):
+                if not same_ros_type(str(actual), type_):
                     raise HardwareError(
                         f"{self.url}: topic {name} is of type {actual or '(unknown)'}, but the hardware file "
                         f"expects {type_} ({role})"
