@@ -6,9 +6,8 @@ and, in ``add_folder`` blocks:
 
 - "Plant": a plant dropdown, the loop status, Pause / Run (the simulation
   freezes in sim time) and a reset button;
-- "Controller": the control mode (open-loop, ct-mpc, fs-mpc, ts-mpc,
-  integrator, the adaptive mrac-mpc, mrac-direct, composite-mpc, and on the
-  Grub the inertia estimators ls-mpc, rls-mpc, mhe-mpc) and its status (rate
+- "Controller": the control mode (the plant's modes of :mod:`controllers.catalog`)
+  and its status (rate
   achieved, last and median step time, deadline misses, solver failures,
   faults);
 - "Goal": steps or a sine (amplitude, hold time or period, which joints), or a

@@ -58,9 +58,13 @@ class ControllerEntry:
 
 CONTROLLERS: tuple[ControllerEntry, ...] = (
     ControllerEntry("ct-mpc", "MPC on the Coupling-Torque linearization", "linearized", "Sec 3.2, Eq 3.21-3.38"),
-    ControllerEntry("fs-mpc", "MPC on the Fixed-State linearization", "linearized", "Sec 3.2.2, Eq 3.8-3.9 / 3.16-3.17"),
+    ControllerEntry("fs-mpc", "MPC on the Fixed-State linearization", "linearized",
+                    "Sec 3.2.2, Eq 3.8-3.9 / 3.16-3.17"),
     ControllerEntry("ts-mpc", "MPC on the Taylor-Series linearization", "linearized", "Sec 3.2, Eq 3.19"),
-    ControllerEntry("integrator", "CT-MPC with an integral shift of its goal", "integrator", "Sec 4.2.3 (the lab's baseline)"),
+    ControllerEntry("integrator", "CT-MPC with an integral shift of its goal", "integrator",
+                    "Sec 4.2.3 (the lab's baseline)"),
+    ControllerEntry("lqr", "receding-horizon LQR on the CT linearization: CT-MPC's cost without its bounds, "
+                    "the command clipped", "linearized", "ours (a baseline: what the constraints are worth)"),
     ControllerEntry("nl-ctl", "nonlinear MPC over the true model (Gauss-Newton SQP)", "nonlinear",
                     "Sec 3.4.3 (NL-CTL)", live=False),
     ControllerEntry("mrac-mpc", "CT-MPC with the thesis's MRAC law on a reference model", "adaptive",

@@ -20,6 +20,7 @@ from controllers.catalog import ADAPTIVE_NAMES, CONTROLLER_NAMES, ESTIMATOR_NAME
 from controllers.gains import MPCWeights
 from controllers.inertia import EstimatingMPC, LeastSquares, MovingHorizon, RecursiveLeastSquares
 from controllers.integrator import IntegratorGains, IntegratorMPC
+from controllers.lqr import RecedingLQR
 from controllers.mpc import LinearizedMPC
 from controllers.nl_ctl import NonlinearMPC
 from plant.model import ArmModel
@@ -80,6 +81,10 @@ def make_controller(
         if options:
             raise ValueError(f"{name} takes no options, got {sorted(options)}")
         return LinearizedMPC(model, _MPC_METHOD[name], dt_s, horizon, weights, joints, backend)
+    if name == "lqr":
+        if options:
+            raise ValueError(f"lqr takes no options, got {sorted(options)}")
+        return RecedingLQR(model, dt_s, horizon, weights, joints)
     if name == "integrator":
         known = {"ki_1_s", "max_shift_deg"}
         if set(options) - known:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -77,3 +78,30 @@ def test_the_layers_import_one_way(package: str) -> None:
     wrong = {str(p.relative_to(REPO_ROOT)): sorted(_imports(p) & set(_LOWER[package]))
              for p in (REPO_ROOT / package).rglob("*.py")}
     assert not {k: v for k, v in wrong.items() if v}
+
+
+def test_the_lqr_baseline_is_ct_mpc_where_no_bound_binds_and_clips_where_one_does() -> None:
+    """The mode added through the catalog: one entry, controllers/lqr.py, one builder line."""
+    from console.loop.core import control_ticks
+    from controllers.mpc import LinearizedMPC
+    from plant.simulator import SimulatedPlant
+
+    model = plant.load_model("king-louie")
+    sim = SimulatedPlant.create("king-louie")
+    lqr, mpc = make_controller("lqr", model, 1 / 300, 35), LinearizedMPC(model, "ct", 1 / 300, 35)
+    mpc.reset(sim.u)
+    free = binding = 0
+    goal = np.deg2rad([0.0, 60.0, 60.0, 60.0])  # far enough that the chambers saturate
+    for tick in control_ticks(sim, lqr, lambda t: goal, 600, 300.0):
+        ref = mpc.step(tick.measurement.x, goal)  # CT-MPC from the same state and held input
+        mpc.u_applied = tick.output.u.copy()
+        u = tick.output.u
+        assert (u >= model.u_min).all() and (u <= model.u_max).all()
+        if ref.plan.unconstrained.all():
+            free += 1
+            assert np.allclose(u, ref.u, atol=1e-9)
+        elif not np.allclose(u, ref.u, atol=1e-6):
+            binding += 1
+    assert free > 50 and binding > 10, (free, binding)  # both kinds of tick were seen
+    q_end = np.rad2deg(tick.measurement.q_rad[1:])
+    assert np.all(q_end > 20.0), q_end  # it drives every link towards the goal (2 s of a 60 deg step)
