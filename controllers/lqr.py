@@ -12,10 +12,7 @@ the MPC's constraint handling is worth.
 
 from __future__ import annotations
 
-import numpy as np
-
-from controllers import linearization as lin
-from controllers.mpc import ControlOutput, LinearizedMPC
+from controllers.mpc import LinearizedMPC
 
 __all__ = ["RecedingLQR"]
 
@@ -30,20 +27,8 @@ class RecedingLQR(LinearizedMPC):
     def __init__(self, model, dt_s: float, horizon: int, weights=None, joints=None) -> None:
         super().__init__(model, "ct", dt_s, horizon, weights, joints, shortcut=True)
 
-    def step(
-        self,
-        x: np.ndarray,
-        q_goal_rad: np.ndarray,
-        accel_offset: np.ndarray | None = None,
-        linear: lin.LinearModel | None = None,
-        u_target: np.ndarray | None = None,
-    ) -> ControlOutput:
-        """One tick (the arguments of :meth:`LinearizedMPC.step`): the LQ plan of every joint's
-        problem, bounds or not; ``plan.unconstrained`` says where they would not have bound."""
-        x, u, q_goal = self.tick_inputs(x, q_goal_rad)
-        linear = linear or self.continuous_model(x, u)
-        model, nominal = self.discretize(x, u, linear, accel_offset)
-        problem = self.problem(model, x, u, q_goal, u_target)
+    def plan(self, problem) -> None:
+        """Every problem's LQ plan, bounds or not (``plan.unconstrained`` of the output says
+        where they would not have bound); no solver is called."""
         self.solver.shortcut(problem)  # the unconstrained minimizer of every problem
         problem.ok[:] = True  # each problem is solved: the LQ problem has no bounds to fail on
-        return self.finish(problem, model, nominal)

@@ -224,11 +224,16 @@ class LinearizedMPC:
         linear = linear or self.continuous_model(x, u)
         model, nominal = self.discretize(x, u, linear, accel_offset)
         problem = self.problem(model, x, u, q_goal, u_target)
+        self.plan(problem)
+        return self.finish(problem, model, nominal)
+
+    def plan(self, problem) -> None:
+        """Every problem's plan: the unconstrained optimum (the Riccati recursion) where the
+        bounds do not bind, the QP solver where they do."""
         binding = self._mpc.shortcut(problem)
         if binding.size:
             self._mpc.condense(problem, binding)
             self._mpc.solve_binding(problem, binding)
-        return self.finish(problem, model, nominal)
 
     # -- the stages of a step (softarm bench times them one by one) --------------
     @property
