@@ -221,9 +221,19 @@ def test_the_grub_imu_decodes_to_the_joint_angle(start_emulator, connect):
     recorder = Recorder()
     recorder.subscribe(ros, imu.name, imu.type)
     _wait_subscribed(emulator, recorder, [imu.name])
-    time.sleep(0.3)
-    messages = recorder.get(imu.name)
-    assert len(messages) >= 20
+    # push the joint now, so that it moves while sampled however long the start took (from q0
+    # under the rest input it settles within about a second)
+    desired = roslibpy.Topic(ros, emulator.config.topics.desired_pressures.name, "std_msgs/Float64MultiArray")
+    first = recorder.count(imu.name)
+    for _ in range(5):
+        desired.publish(roslibpy.Message({"layout": {"dim": [], "data_offset": 0}, "data": [100.0, 10.0]}))
+        time.sleep(0.02)
+
+    def distinct() -> int:  # samples of distinct physics steps (a stalled physics thread repeats one)
+        return len({_stamp_s(m) for _, m in recorder.get(imu.name)[first:]})
+
+    _wait_for(lambda: distinct() >= 40, 20.0, "40 IMU samples of distinct physics steps after the push")
+    messages = recorder.get(imu.name)[first:]
     qs, ts, omegas = [], [], []
     for _, msg in messages:
         o = msg["orientation"]
