@@ -41,9 +41,7 @@ from plant.names import PLANT_NAMES
 
 __all__ = ["main", "build_parser"]
 
-PLANT_CHOICES = PLANT_NAMES  # the catalog's plants (plant.names: standard library only)
-RECORD_RATE_CHOICES = ("control", "physics")  # console.recorder.RECORD_RATES, the same way
-CONTROLLER_CHOICES = LIVE_MODES  # the console's modes, from the catalog (standard library only)
+RECORD_RATE_CHOICES = ("control", "physics")  # console.recorder.RECORD_RATES (no numpy yet; a test compares)
 
 
 SWITCH_INTERVAL_S = 0.001
@@ -154,9 +152,9 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Simulate a plant in real time and serve the operator page, the REST API "
         "(docs at /docs) and the viser 3D view, until Ctrl-C.",
     )
-    p.add_argument("--plant", choices=PLANT_CHOICES, default="king-louie", help="plant to start with")
+    p.add_argument("--plant", choices=PLANT_NAMES, default="king-louie", help="plant to start with")
     p.add_argument(
-        "--controller", choices=CONTROLLER_CHOICES, default="ct-mpc",
+        "--controller", choices=LIVE_MODES, default="ct-mpc",
         help="control mode to start with; open-loop: the sliders set the inputs (default: %(default)s)",
     )
     p.add_argument(
@@ -482,7 +480,7 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--readers", type=int, default=60, help="--estop: reads kept in flight (default: %(default)s)")
     p.add_argument("--tries", type=int, default=20, help="--estop: e-stops timed (default: %(default)s)")
-    p.add_argument("--plant", choices=PLANT_CHOICES, help="--bridge: the robot (king-louie); --soak: (grub)")
+    p.add_argument("--plant", choices=PLANT_NAMES, help="--bridge: the robot (king-louie); --soak: (grub)")
     p.add_argument("--controller", help="--bridge: the control mode (ct-mpc)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="--load: seconds under load (60); --bridge: seconds per phase (20)")
@@ -749,7 +747,7 @@ def add_emulate_hardware_parser(subparsers: argparse._SubParsersAction) -> None:
         "Faults are injected at run time by publishing JSON on /emulator/fault (std_msgs/String), e.g. "
         '{"fault": "drop", "topic": "/vive/tracker_hand", "duration_s": 1.0}.',
     )
-    p.add_argument("--plant", choices=PLANT_CHOICES, required=True, help="the robot to emulate")
+    p.add_argument("--plant", choices=PLANT_NAMES, required=True, help="the robot to emulate")
     p.add_argument(
         "--port", type=int, default=None,
         help="rosbridge port on 127.0.0.1 (default: the hardware file's rosbridge.port, 9090 if absent; 0: any free)",

@@ -41,9 +41,9 @@ def __getattr__(name: str) -> Any:
     """The package's names load their module on first use (PEP 562): ``import plant`` and
     :mod:`plant.names` stay free of numpy and Pinocchio until a model is asked for. A submodule
     (``plant.simulator``) is imported the same way."""
-    module = _HOME.get(name)
     if name.startswith("__"):  # dunders (doctest's __test__, ...) are never submodules
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    module = _HOME.get(name)
     if module is not None:
         value = getattr(importlib.import_module(module), name)
     else:

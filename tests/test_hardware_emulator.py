@@ -225,9 +225,9 @@ def test_the_grub_imu_decodes_to_the_joint_angle(start_emulator, connect):
     # under the rest input it settles within about a second)
     desired = roslibpy.Topic(ros, emulator.config.topics.desired_pressures.name, "std_msgs/Float64MultiArray")
     first = recorder.count(imu.name)
-    for _ in range(5):
-        desired.publish(roslibpy.Message({"layout": {"dim": [], "data_offset": 0}, "data": [100.0, 10.0]}))
-        time.sleep(0.02)
+    push = roslibpy.Message({"layout": {"dim": [], "data_offset": 0}, "data": [100.0, 10.0]})
+    _wait_for(lambda: desired.publish(push) or np.allclose(emulator.sim_u(), [100.0, 10.0]), 10.0,
+              "the emulator to take the push")  # sent again each poll until the valves hold it
 
     def distinct() -> int:  # samples of distinct physics steps (a stalled physics thread repeats one)
         return len({_stamp_s(m) for _, m in recorder.get(imu.name)[first:]})
