@@ -139,7 +139,7 @@ def check_serve_access(host: str, token: str | None) -> str | None:
         if not is_loopback(host):
             raise AccessError(
                 f"--host {host} exposes the console beyond this computer: give an operator token with "
-                f"--token TOKEN or the environment variable {TOKEN_ENV} (at least {MIN_TOKEN_LENGTH} "
+                f"--token=TOKEN or the environment variable {TOKEN_ENV} (at least {MIN_TOKEN_LENGTH} "
                 "characters, e.g. `python -c \"import secrets; print(secrets.token_urlsafe(24))\"`), "
                 "or leave both out and use the token softarm serve makes, or listen on 127.0.0.1"
             )

@@ -161,17 +161,24 @@ class BenchServer:
         self._recordings = tempfile.TemporaryDirectory(prefix="softarm-bench-load-recordings-")
         self._proc: subprocess.Popen | None = None
 
+    def serve_args(self) -> list[str]:
+        """The ``softarm serve`` arguments of this server. The token is given as
+        ``--token=TOKEN``: one in 64 random tokens starts with ``-``, which argparse would
+        read as an option after a separate ``--token``."""
+        return [
+            "serve", "--plant", self._cfg.plant, "--controller", self._cfg.controller, "--host", "127.0.0.1",
+            "--port", str(self.port), "--viser-port", str(self.viser_port),
+            "--recordings-dir", self._recordings.name, f"--token={self.token}", *self._extra_args,
+        ]
+
     def __enter__(self) -> BenchServer:
         env = dict(os.environ)
         env["OPENBLAS_NUM_THREADS"] = "1"
         env.pop("SOFTARM_TOKEN", None)  # the token is the one given here: the bench's PATCHes carry it
-        cmd = [
-            sys.executable, "-m", "console.cli", "serve", "--plant", self._cfg.plant,
-            "--controller", self._cfg.controller, "--host", "127.0.0.1", "--port", str(self.port),
-            "--viser-port", str(self.viser_port), "--recordings-dir", self._recordings.name, "--token", self.token,
-            *self._extra_args,
-        ]
-        self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "console.cli", *self.serve_args()], stdout=self._log, stderr=subprocess.STDOUT,
+            env=env,
+        )
         deadline = time.monotonic() + _START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self._proc.poll() is not None:

@@ -115,3 +115,14 @@ def test_the_extra_loads_run_through_the_load_phase_and_are_gone_after() -> None
     args = build_parser().parse_args(["bench", "--load", "--cpu-hogs", "1", "--chromium"])
     resolved = load_bench_config(args)
     assert (resolved.cpu_hogs, resolved.chromium) == (1, True)
+
+
+def test_the_servers_command_keeps_a_token_that_starts_with_a_dash() -> None:
+    """One random token in 64 starts with '-': the bench's console must still start with it
+    (a separate ``--token -x...`` is read by argparse as a missing value)."""
+    from console.bench_load import BenchServer
+
+    server = BenchServer(LoadConfig(plant="grub", controller="open-loop"))
+    server.token = "-" + "x" * 31
+    args = build_parser().parse_args(server.serve_args())
+    assert args.token == server.token and (args.plant, args.controller) == ("grub", "open-loop")

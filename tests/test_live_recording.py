@@ -357,6 +357,23 @@ def call_post(url: str) -> dict:
     return send_json("POST", url, timeout_s=60.0)
 
 
+def child_pids(pid: int) -> list[int]:
+    """The children of process ``pid`` (those of every thread of it; Linux's /proc)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
+def process_gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (gone, or a zombie nobody has reaped yet)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
 def test_a_console_killed_with_sigkill_leaves_a_readable_recording(start_serve, tmp_path: Path) -> None:
     with start_serve("--plant", "grub", "--recordings-dir", str(tmp_path)) as served:
         served.wait_for_line(r"operator page:")
@@ -367,11 +384,14 @@ def test_a_console_killed_with_sigkill_leaves_a_readable_recording(start_serve, 
         t_before = get_json(f"{api}/api/state")["t_s"]  # at or after those ticks
         viewer = call_post(f"{api}/api/recordings/{get_json(f'{api}/api/recordings/current')['name']}/open")
         time.sleep(1.0)  # the writer flushes every 0.25 s: what was there a second ago is on disk
+        children = child_pids(served.proc.pid)  # the loop process and rerun's viewer
         served.proc.send_signal(signal.SIGKILL)
         assert served.proc.wait(timeout=10) == -signal.SIGKILL
     # rerun's viewer, a child of the console, dies with it (Linux)
     wait_until(lambda: port_is_free(viewer["viewer_port"]) and port_is_free(viewer["grpc_port"]),
                "the rerun viewer to go with the console", timeout_s=15)
+    # the loop process engages the e-stop, finishes the recording and exits: read it after that
+    wait_until(lambda: all(process_gone(pid) for pid in children), "the loop process to exit", timeout_s=30)
     path = only_file(tmp_path)
     t, _q = read_series(path, "plant/q_deg")  # rerun's own reader would refuse a cut-off file
     survived = int(np.sum(t <= t_before))
@@ -381,6 +401,7 @@ def test_a_console_killed_with_sigkill_leaves_a_readable_recording(start_serve, 
           f"(killed at about t = {t_before + 1.0:.3f} s)")
     assert fraction >= 0.8
     assert recording_metrics(path)["samples"] == len(t)  # `softarm recordings show` reads it too
+    assert any("UI process is gone" in text for text in texts_of(path, "events/estop"))
 
 
 def test_a_runtime_started_again_records_a_new_run(tmp_path: Path) -> None:
