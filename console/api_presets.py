@@ -3,18 +3,20 @@
 ``GET /api/presets`` lists the saved presets, ``GET /api/presets/{name}`` shows one,
 ``PUT /api/presets/{name}`` saves what runs now under that name, ``POST
 /api/presets/{name}/load`` applies one, ``DELETE /api/presets/{name}`` removes one,
-and ``POST /api/gains/reset`` puts the weights and adaptive gains back to the
-controller's defaults (see :mod:`console.presets`). A name that is not a plain
+and ``POST /api/gains/reset`` puts the weights to a weight set (``?weights=tuned`` or
+``thesis``) and the adaptive gains back to their defaults (see :mod:`console.presets`). A name that is not a plain
 file name, a preset of another plant or one whose gains the schemas refuse get 422
 with the reason (nothing changed); an unknown name 404.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Query
 from pydantic import BaseModel, Field
+
+from controllers.gains import WEIGHT_SETS
 
 from console.control import adaptive_gains_dict, weights_dict
 from console.api_common import ErrorResponse
@@ -51,7 +53,7 @@ class PresetResponse(BaseModel):
 
 
 class GainsResetResponse(BaseModel):
-    weights: dict[str, list[float]] = Field(description="the default MPC weights, now in use")
+    weights: dict[str, list[float]] = Field(description="the weight set's MPC weights, now in use")
     adaptive_gains: dict[str, Any] | None = Field(
         description="the default adaptive gains, now in use (null on a plant without an adaptive controller)"
     )
@@ -116,11 +118,17 @@ def presets_router(runtime: Runtime, store: PresetStore) -> APIRouter:
         return PresetInfo(**preset.summary())
 
     @router.post("/api/gains/reset", response_model=GainsResetResponse, tags=["control"])
-    def reset() -> GainsResetResponse:
-        """The MPC weights and the adaptive gains back to the controller's defaults (the thesis's
-        weights; the adaptive gains of the law asked for last); mode, theta and goal kept."""
-        weights, adaptive = reset_gains(runtime)
-        return GainsResetResponse(weights=weights_dict(weights),
+    def reset(
+        weights: Literal[WEIGHT_SETS] | None = Query(
+            None, description="the weight set: `tuned` (what the console starts on in simulation) or `thesis` "
+            "(the thesis's weights); default: the one the console started with",
+        ),
+    ) -> GainsResetResponse:
+        """The MPC weights to a weight set (by default the one the console started with: tuned in
+        simulation, the thesis's on a real robot) and the adaptive gains back to their defaults
+        (those of the law asked for last); mode, theta and goal kept."""
+        chosen, adaptive = reset_gains(runtime, weights)
+        return GainsResetResponse(weights=weights_dict(chosen),
                                   adaptive_gains=None if adaptive is None else adaptive_gains_dict(adaptive))
 
     return router

@@ -59,7 +59,7 @@ from pydantic import ValidationError
 
 from controllers.adaptive import ADAPTIVE_LAWS, AdaptiveGains, AdaptiveMPC
 from controllers.catalog import ADAPTIVE_NAMES, CONTROLLERS, LIVE_MODES, OPEN_LOOP, modes_for
-from controllers.gains import ImpedanceMPCWeights, MPCWeights, PressureMPCWeights, default_weights
+from controllers.gains import ImpedanceMPCWeights, MPCWeights, PressureMPCWeights, weight_set
 from controllers.goals import GoalEvent, SineTrajectory
 from controllers.inertia import EstimatingMPC
 from controllers.registry import make_controller
@@ -568,7 +568,9 @@ class ClosedLoop:
         mode: one of :data:`CONTROL_MODES`.
         rest_input: the plant's rest input, the safe command of a pneumatic plant.
         factory: builds controllers (tests inject fakes here).
-        weights: initial weights (default: the thesis's, :func:`default_weights`).
+        weights: initial weights (default: the ``start_weights`` set).
+        start_weights: the weight set a new loop starts with and a reset gives back
+            (:data:`controllers.gains.WEIGHT_SETS`): ``tuned`` (the default) or ``thesis``.
         spec: rate and horizon (default: :func:`control_spec`).
         clock: wall clock in seconds (monotonic).
         adaptive: the plant's adaptive controller to keep (with its theta), e.g. across
@@ -592,6 +594,7 @@ class ClosedLoop:
         adaptive: AdaptiveMPC | None = None,
         adaptive_gains: AdaptiveGains | None = None,
         events: EventLog | None = None,
+        start_weights: str = "tuned",
     ) -> None:
         validate_mode(mode, info.name)
         self.info = info
@@ -600,7 +603,8 @@ class ClosedLoop:
         self._factory = factory
         self._clock = clock
         self._weights_cls = weights_class(model)
-        initial = weights if weights is not None else default_weights(model)
+        self._start_weights = start_weights
+        initial = weights if weights is not None else weight_set(model, start_weights)
         self._check_weights(initial)
         self._rest_input = np.asarray(rest_input, dtype=float).copy()
         self._pressure = info.input_kind == InputKind.PRESSURE
@@ -682,9 +686,10 @@ class ClosedLoop:
         """The weights schema of this plant."""
         return self._weights_cls
 
-    def default_weights(self) -> MPCWeights:
-        """The thesis's weights for this plant's nominal model (what a new loop starts with)."""
-        return default_weights(self._model)
+    def default_weights(self, name: str | None = None) -> MPCWeights:
+        """The weight set ``name`` (:data:`controllers.gains.WEIGHT_SETS`) for this plant's nominal
+        model; by default the one a new loop starts with. Raises ValueError for an unknown set."""
+        return weight_set(self._model, name or self._start_weights)
 
     @property
     def goal(self) -> LiveGoal:

@@ -386,12 +386,16 @@ def load_preset(runtime: Runtime, store: PresetStore, name: str) -> Preset:
     return preset
 
 
-def reset_gains(runtime: Runtime) -> tuple[MPCWeights, AdaptiveGains | None]:
-    """The weights, and the adaptive gains (on a plant with an adaptive controller), back to the
-    controller's defaults (:func:`controllers.gains.default_weights`,
-    :func:`controllers.adaptive.default_adaptive_gains` for the law asked for last); the mode,
-    theta and the goal are kept. Returns what was set."""
-    weights = runtime.set_weights(runtime.default_weights())
+def reset_gains(runtime: Runtime, weight_set: str | None = None) -> tuple[MPCWeights, AdaptiveGains | None]:
+    """The weights to the named set (:data:`controllers.gains.WEIGHT_SETS`: ``tuned`` or
+    ``thesis``; default: the one the console started with, :meth:`Runtime.default_weights`), and
+    the adaptive gains (on a plant with an adaptive controller) back to their defaults
+    (:func:`controllers.adaptive.default_adaptive_gains` for the law asked for last); the mode,
+    theta and the goal are kept. Returns what was set.
+
+    Raises:
+        ValueError: an unknown weight set (nothing changed)."""
+    weights = runtime.set_weights(runtime.default_weights(weight_set))
     try:
         defaults = runtime.default_adaptive_gains()
     except AdaptiveInactiveError:

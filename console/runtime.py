@@ -713,9 +713,16 @@ class Runtime:
         """The gains of the current plant's weights schema, with their slider ranges."""
         return gain_fields(self._loop.weights_class)
 
-    def default_weights(self) -> MPCWeights:
-        """The controller's default weights on the current plant (a plant switch starts with them)."""
-        return self._loop.default_weights()
+    def default_weights(self, name: str | None = None) -> MPCWeights:
+        """The weight set ``name`` on the current plant (:data:`controllers.gains.WEIGHT_SETS`); by
+        default the one the console starts with and a plant switch starts with: ``tuned`` on a
+        simulated plant, ``thesis`` on a real robot (the weights the thesis ran on the physical
+        arms; the tuned ones were found on the simulated plants' assumed parameters).
+
+        Raises:
+            ValueError: an unknown weight set.
+        """
+        return self._loop.default_weights(name)
 
     def default_adaptive_gains(self) -> AdaptiveGains:
         """The adaptive controller's default gains on the current plant, for its regressor and the
@@ -1290,7 +1297,8 @@ class Runtime:
     # ------------------------------------------------------------------ the loop
 
     def _new_loop(self, sim: SimulatedPlant, mode: str) -> ClosedLoop:
-        """The closed loop of ``sim``, on a nominal model of its own (default weights)."""
+        """The closed loop of ``sim``, on a nominal model of its own, with the default weights
+        (:meth:`default_weights`: tuned in simulation, the thesis's on a real robot)."""
         return ClosedLoop(
             sim.info,
             self._model_factory(sim.info.name),
@@ -1299,6 +1307,7 @@ class Runtime:
             factory=self._controller_factory,
             clock=self._clock,
             events=self._events,
+            start_weights="thesis" if sim.info.extra.get("hardware") else "tuned",
         )
 
     def _reset_published_locked(self) -> None:

@@ -1229,8 +1229,9 @@ class Viewer:
             dropdown.options = names
 
     def _build_presets(self, server: viser.ViserServer) -> None:
-        """The "Presets" folder (folded): a name, the saved presets, Save / Load / Reset to defaults
-        (:mod:`console.presets`: the mode, the MPC weights and, adaptive, the adaptive gains)."""
+        """The "Presets" folder (folded): a name, the saved presets, Save / Load, and Reset to the
+        default or the thesis's weights (:mod:`console.presets`: the mode, the MPC weights and,
+        adaptive, the adaptive gains)."""
         with server.gui.add_folder("Presets", order=3.2, expand_by_default=False):
             name = server.gui.add_text("Preset name", "", hint="letters, digits, '.', '_', '-'; "
                                        f"saved as {self._presets.folder}/<name>.toml (replaced if it exists)")
@@ -1241,7 +1242,11 @@ class Viewer:
                 "Saved presets", names, initial_value=names[0], hint="this plant's first; another plant's is refused")
             load = server.gui.add_button("Load preset", icon=viser.Icon.UPLOAD)
             reset = server.gui.add_button("Reset gains to defaults", icon=viser.Icon.REFRESH,
-                                          hint="the thesis's weights and the default adaptive gains")
+                                          hint="the weights the console started with (tuned in simulation, the "
+                                          "thesis's on a robot) and the default adaptive gains")
+            thesis = server.gui.add_button("Thesis's gains", icon=viser.Icon.BOOK,
+                                           hint="the thesis's weights (Table 3.1, Sec 3.4.2) and the default "
+                                           "adaptive gains")
 
         @save.on_click
         def _(event: viser.GuiEvent) -> None:
@@ -1266,16 +1271,20 @@ class Viewer:
                 return
             self._inform(event, "Preset loaded", f"{loaded.name}: {loaded.controller}")
 
-        @reset.on_click
-        def _(event: viser.GuiEvent) -> None:
-            if not self._guard(event):
-                return
-            try:
-                reset_gains(self._runtime)
-            except (ValueError, RuntimeError) as err:
-                self._notify(event, "Gains not reset", str(err))
-                return
-            self._inform(event, "Gains reset", "the controller's default weights and adaptive gains")
+        def reset_to(weight_set: str | None, what: str):
+            def on_click(event: viser.GuiEvent) -> None:
+                if not self._guard(event):
+                    return
+                try:
+                    reset_gains(self._runtime, weight_set)
+                except (ValueError, RuntimeError) as err:
+                    self._notify(event, "Gains not reset", str(err))
+                    return
+                self._inform(event, "Gains reset", what)
+            return on_click
+
+        reset.on_click(reset_to(None, "the default weights and adaptive gains"))
+        thesis.on_click(reset_to("thesis", "the thesis's weights and the default adaptive gains"))
 
     # ------------------------------------------------------------------ helpers
 

@@ -23,8 +23,11 @@ __all__ = [
     "PressureMPCWeights",
     "MPCWeights",
     "default_weights",
+    "weight_set",
     "weight_tables",
     "BAXTER_TABLE_3_1",
+    "WEIGHT_SETS",
+    "TUNED_WEIGHTS",
 ]
 
 Weight = Annotated[float, Field(strict=True, ge=0.0, allow_inf_nan=False)]
@@ -57,22 +60,22 @@ class _PerJoint(BaseModel):
 class ImpedanceMPCWeights(_PerJoint):
     """Weights of the Baxter MPC cost, Eq 3.39, per joint (q in rad, q_des in rad)."""
 
-    alpha: tuple[Weight, ...] = Field(description="tracking weight on (q_goal - q)^2", json_schema_extra=_slider(0, 50, 0.1))
-    beta: tuple[Weight, ...] = Field(description="velocity weight on qd^2", json_schema_extra=_slider(0, 1, 0.005))
+    alpha: tuple[Weight, ...] = Field(description="tracking weight on (q_goal - q)^2", json_schema_extra=_slider(0, 50, 0.01))
+    beta: tuple[Weight, ...] = Field(description="velocity weight on qd^2", json_schema_extra=_slider(0, 1, 0.0001))
     gamma: tuple[Weight, ...] = Field(
-        description="input-rate weight on (q_des,k+1 - q_des,k)^2", json_schema_extra=_slider(0, 2000, 5)
+        description="input-rate weight on (q_des,k+1 - q_des,k)^2", json_schema_extra=_slider(0, 2000, 0.01)
     )
 
 
 class PressureMPCWeights(_PerJoint):
     """Weights of the pneumatic MPC cost, Eq 3.40, per joint (q in rad, pressures in kPa)."""
 
-    alpha: tuple[Weight, ...] = Field(description="tracking weight on (q_goal - q)^2", json_schema_extra=_slider(0, 100, 0.5))
+    alpha: tuple[Weight, ...] = Field(description="tracking weight on (q_goal - q)^2", json_schema_extra=_slider(0, 100, 0.01))
     beta: tuple[Weight, ...] = Field(
-        description="input-rate weight on (p_des,k+1 - p_des,k)^2, both chambers", json_schema_extra=_slider(0, 10, 0.05)
+        description="input-rate weight on (p_des,k+1 - p_des,k)^2, both chambers", json_schema_extra=_slider(0, 10, 0.001)
     )
     gamma: tuple[Weight, ...] = Field(
-        description="stiffness weight on (p_des,k - p_target)^2, both chambers", json_schema_extra=_slider(0, 0.01, 1e-5)
+        description="stiffness weight on (p_des,k - p_target)^2, both chambers", json_schema_extra=_slider(0, 5e-4, 1e-8)
     )
     p_target_kpa: tuple[Weight, ...] = Field(
         description="pressure the stiffness term pulls both chambers towards", json_schema_extra=_slider(0, 137.9, 0.5)
@@ -103,6 +106,50 @@ def default_weights(model: ArmModel, joints: tuple[int, ...] | None = None) -> M
     return PressureMPCWeights(
         alpha=(10.0,) * n, beta=(0.7,) * n, gamma=(5e-5,) * n, p_target_kpa=(model.params.rest_pressure_kpa,) * n
     )
+
+
+WEIGHT_SETS = ("thesis", "tuned")
+"""The named weight sets of every plant. ``thesis``: the thesis's weights
+(:func:`default_weights`), what the experiments reproduce. ``tuned``: found by
+``softarm tune`` on the plant's ``<plant>-goal`` experiment (its space file in
+``console/tuning/spaces/`` says how; :data:`TUNED_WEIGHTS`), what the console starts on,
+because it reaches the goal: on the simulated plants the thesis's weights leave King
+Louie's links 2-8 deg short of 20 deg steps (the stiffness term, Eq 3.40, pulls both
+chambers towards p_target), and Baxter's light wrist joints ringing, its end effector
+38 cm from the goal pose after 8 s (``softarm experiment <plant>-goal`` runs both sets)."""
+
+TUNED_WEIGHTS: dict[str, dict[str, tuple[float, ...]]] = {
+    # each from `softarm tune <plant>-goal --space console/tuning/spaces/<plant>-goal.toml` (the
+    # command, its trial count and seed are at the top of the space file), rounded to the
+    # sliders' steps, so that the GUI shows what runs
+    "baxter": {  # trial 46 of 120
+        "alpha": (15.89, 1.65, 25.87, 2.61, 1.38, 43.9, 8.8),
+        "beta": (0.3763, 0.0217, 0.1012, 0.1256, 0.0558, 0.063, 0.0293),
+        "gamma": (528.2, 868.2, 1.49, 8.71, 6.18, 19.8, 0.23),
+    },
+    "grub": {"alpha": (65.33,), "beta": (2.633,), "gamma": (8.2e-07,)},  # trial 22 of 60
+    "king-louie": {  # trial 114 of 120
+        "alpha": (22.29, 2.97, 2.01, 3.38),
+        "beta": (0.28, 0.084, 0.086, 0.188),
+        "gamma": (2.7e-07,) * 4,
+    },
+}
+"""The ``tuned`` weights, per plant name, every joint (the gains absent here are the thesis's)."""
+
+
+def weight_set(model: ArmModel, name: str, joints: tuple[int, ...] | None = None) -> MPCWeights:
+    """The weight set ``name`` (one of :data:`WEIGHT_SETS`) for ``model``'s joints (0-based
+    indices, default all): the thesis's weights with the tuned ones of the plant on top.
+
+    Raises ValueError for an unknown set."""
+    if name not in WEIGHT_SETS:
+        raise ValueError(f"unknown weight set {name!r}; the sets are {', '.join(WEIGHT_SETS)}")
+    weights = default_weights(model, joints)
+    if name == "thesis":
+        return weights
+    joints = tuple(range(model.n_joints)) if joints is None else tuple(joints)
+    tuned = {key: tuple(values[j] for j in joints) for key, values in TUNED_WEIGHTS.get(model.name, {}).items()}
+    return type(weights)(**{**weights.model_dump(), **tuned})
 
 
 def weight_tables(

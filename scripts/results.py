@@ -79,6 +79,9 @@ RESULTS: tuple[Result, ...] = (
            ("goal.n_steps=1", "goal.hold_s=60", "duration_s=60", "adaptation.warmup_s=0"),
            title="King Louie, 3 lb unknown, one goal held from theta = 0 (Sec 4.2.3)", thesis=False),
     Result("pick-and-place", "pick-and-place", title="Pick and place, 3 lb from 90 s to 210 s (Fig 4.11)"),
+    Result("grub-goal", "grub-goal", title="Out of the box: the Grub, the thesis's weights and the tuned ones"),
+    Result("king-louie-goal", "king-louie-goal", title="Out of the box: King Louie, all four links"),
+    Result("baxter-goal", "baxter-goal", title="Out of the box: Baxter, all seven joints"),
 )
 """Every published result, in the page's order: the one list of what the docs show."""
 

@@ -143,9 +143,10 @@ def test_serve_with_a_token_guards_changes_end_to_end(start_serve) -> None:
     with start_serve("--plant", "grub", "--controller", "open-loop", "--token", TOKEN) as served:
         served.wait_for_line(r"operator token required")
         assert request("GET", "/api/health", None, {})[0] == 200
+        before = request("GET", "/api/gains", None, {})[1]
         status, body = request("PATCH", "/api/gains", {"gamma": 0}, {})
         assert status == 401 and "operator token" in body["detail"]
-        assert request("GET", "/api/gains", None, {})[1]["gamma"] == [5e-5]  # refused: unchanged
+        assert before["gamma"] != [0.0] and request("GET", "/api/gains", None, {})[1] == before  # refused: unchanged
         status, body = request("PATCH", "/api/gains", {"gamma": 0}, BEARER)
         assert status == 200 and body["gamma"] == [0.0]
         assert request("GET", "/api/gains", None, {})[1]["gamma"] == [0.0]
@@ -182,8 +183,9 @@ def test_every_state_changing_route_needs_the_token(app, client: TestClient, run
 
 
 def test_the_token_lets_changes_through(client: TestClient, runtime: Runtime) -> None:
+    before = runtime.weights
     assert client.patch("/api/gains", json={"gamma": 0}).status_code == 401
-    assert runtime.weights.gamma == (5e-5,) * 4  # refused: nothing changed
+    assert runtime.weights == before and before.gamma != (0.0,) * 4  # refused: nothing changed
     for headers in (BEARER, HEADER, {"authorization": f"bearer {TOKEN}"}):
         response = client.patch("/api/gains", json={"alpha": 12}, headers=headers)
         assert response.status_code == 200, response.text
@@ -368,6 +370,7 @@ def test_viser_tabs_over_the_websocket_each_need_the_token(tmp_path) -> None:
         viewer.start()
         server = viewer._server  # noqa: SLF001
         alpha = viewer._view.gain_sliders[("alpha", 0)]  # noqa: SLF001
+        started = rt.weights.alpha
 
         def token_field(client) -> object:
             fields = [h for h in client.gui._gui_input_handle_from_uuid.values()  # noqa: SLF001
@@ -392,7 +395,7 @@ def test_viser_tabs_over_the_websocket_each_need_the_token(tmp_path) -> None:
 
                 await tab_b.send(wire(messages.GuiUpdateMessage(alpha._impl.uuid, {"value": 33.0})))  # noqa: SLF001
                 await asyncio.sleep(1.0)
-                assert rt.weights.alpha == (10.0,) and alpha.value == 10.0  # refused and put back
+                assert rt.weights.alpha == started and alpha.value == started[0]  # refused and put back
 
                 await tab_a.send(wire(messages.GuiUpdateMessage(field_a._impl.uuid, {"value": TOKEN})))  # noqa: SLF001
                 await wait_for(lambda: viewer._access.allowed(id_a), "tab A's token")  # noqa: SLF001

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from conftest import get_json, port_is_free, send_json, wait_until
+from controllers.gains import TUNED_WEIGHTS
 
 pytestmark = pytest.mark.browser
 
@@ -182,7 +183,7 @@ def test_operator_tunes_mpc_and_steps_the_arm_from_the_browser(chromium, start_s
                 lambda: (g := get_json(f"{api}/api/gains"))["alpha"][0] == pytest.approx(slider_max) and g,
                 "GET /api/gains to show the new alpha",
             )
-            assert gains["alpha"][1:] == [10.0, 10.0, 10.0]  # the other joints keep theirs
+            assert gains["alpha"][1:] == list(TUNED_WEIGHTS["king-louie"]["alpha"][1:])  # the others keep theirs
             # The sliders of the open-loop command are inactive under a controller.
             assert slider_thumb(frame, "J1 p+ (kPa)").get_attribute("aria-disabled") == "true"
 

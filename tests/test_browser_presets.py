@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from conftest import send_json, wait_until
+from controllers.gains import TUNED_WEIGHTS
 from test_browser import chromium, choose, get_json, open_console  # noqa: F401 (chromium: a fixture)
 
 pytestmark = pytest.mark.browser
@@ -46,7 +47,10 @@ def test_operator_saves_and_loads_a_preset_from_the_browser(chromium, start_serv
             assert gains["gamma"] == [0.0] * 4
             page.locator("#viser").screenshot(path=str(artifacts_dir / "presets.png"))
 
+            frame.get_by_role("button", name="Thesis's gains").click()
+            wait_until(lambda: get_json(f"{api}/api/gains")["alpha"] == [10.0] * 4, "the thesis's gains")
             frame.get_by_role("button", name="Reset gains to defaults").click()
-            wait_until(lambda: get_json(f"{api}/api/gains")["alpha"] == [10.0] * 4, "the default gains")
+            wait_until(lambda: get_json(f"{api}/api/gains")["alpha"] == list(TUNED_WEIGHTS["king-louie"]["alpha"]),
+                       "the tuned gains the console started on")
         finally:
             page.close()

@@ -14,6 +14,7 @@ import pytest
 
 from conftest import REPO_ROOT, port_is_free, send_json, wait_until
 from test_browser import PlaywrightTimeoutError, chromium  # noqa: F401 - the shared Chromium fixture
+from controllers.gains import TUNED_WEIGHTS
 
 pytestmark = pytest.mark.browser
 
@@ -81,11 +82,6 @@ def test_operator_opens_a_recording_in_rerun_and_deletes_one(chromium, start_ser
 
 # -- recordings that explain themselves: the blueprint, and two runs compared ----------------------
 
-TUNED_WEIGHTS = {  # the best of `softarm tune king-louie-steps --space console/tuning/spaces/king-louie-steps.toml`
-    "alpha": [10.0, 7.503066, 15.009474, 4.358610],  # (30 trials, TPE, seed 0: trial 27, mean RMS 11.7 deg
-    "beta": [0.7, 0.549688, 0.758320, 0.474238],  # against 13.1 with the thesis's weights; J1 does not move)
-    "gamma": [5e-05, 5.465073e-06, 5.465073e-06, 5.465073e-06],
-}
 STEPS = {"kind": "steps", "amplitude_deg": 40.0, "hold_s": 4.0, "joints": [2, 3, 4]}  # Fig 3.8's steps
 SHOTS = ("rerun-blueprint-king-louie.png", "recordings-compare.png", "rerun-compare.png")
 """This test's screenshots (docs/images/<name> with $SOFTARM_SCREENSHOTS_DIR=docs/images)."""
@@ -128,11 +124,15 @@ def test_operator_compares_the_thesis_weights_with_tuned_ones(chromium, start_se
     with start_serve("--plant", "king-louie", "--recordings-dir", str(tmp_path)) as served:
         api = served.base_url
         console_url = served.wait_for_line(r"operator page:\s+(\S+)").group(1)
-        thesis = wait_until(lambda: call(f"{api}/api/recordings/current")["name"], "the first recording")
+        first = wait_until(lambda: call(f"{api}/api/recordings/current")["name"], "the first recording")
+        call(f"{api}/api/gains/reset?weights=thesis", "POST")  # the console starts on the tuned set
+        call(f"{api}/api/reset", "POST")  # a new run (t = 0), with the thesis's weights from its start
+        thesis = wait_until(lambda: (n := call(f"{api}/api/recordings/current")["name"]) != first and n,
+                            "the thesis's run's recording")
         call(f"{api}/api/goal", "PUT", STEPS)
         wait_until(lambda: call(f"{api}/api/recordings/current")["metrics"]["duration_s"] > 10.0,
                    "10 s with the thesis's weights", timeout_s=120)
-        call(f"{api}/api/gains", "PATCH", TUNED_WEIGHTS)
+        call(f"{api}/api/gains/reset", "POST")  # back to the shipped tuned weights
         call(f"{api}/api/reset", "POST")  # a new run (t = 0), with the tuned weights from its start
         tuned = wait_until(lambda: (n := call(f"{api}/api/recordings/current")["name"]) != thesis and n,
                            "the tuned run's recording")
@@ -165,7 +165,8 @@ def test_operator_compares_the_thesis_weights_with_tuned_ones(chromium, start_se
             rows = {r.locator("td").nth(0).inner_text(): (r.locator("td").nth(1).inner_text(),
                                                          r.locator("td").nth(2).inner_text())
                     for r in page.locator("#compare-rows tr").all()}
-            assert rows["weight alpha at start"] == ("[10, 10, 10, 10]", "[10, 7.503, 15.01, 4.359]"), rows
+            tuned_alpha = "[" + ", ".join(f"{v:.4g}" for v in TUNED_WEIGHTS["king-louie"]["alpha"]) + "]"
+            assert rows["weight alpha at start"] == ("[10, 10, 10, 10]", tuned_alpha), rows
             for link in ("2", "3", "4"):  # the moving links' step metrics, both sides numbers
                 a, b = rows[f"link {link} RMS error [deg]"]
                 assert float(a) > 0 and float(b) > 0, (link, a, b)

@@ -24,7 +24,7 @@ from console.control import GRUB_ONLY_MODES, ControlSpec, build_controller, cont
 from console.goal import build_steps
 from console.loop.clock import SimClock
 from console.runtime import Runtime
-from controllers.gains import MPCWeights, PressureMPCWeights
+from controllers.gains import TUNED_WEIGHTS, MPCWeights, PressureMPCWeights
 from plant.interface import Fault
 from plant.model import ArmModel
 from plant.simulator import SimulatedPlant
@@ -115,7 +115,9 @@ def test_a_plant_switch_rebuilds_the_controller_for_the_new_plant() -> None:
         assert rt.controller == "ts-mpc"
         name, plant, controller = spy.built[-1]
         assert (name, plant) == ("ts-mpc", "grub")
-        assert rt.weights == PressureMPCWeights(alpha=(10.0,), beta=(0.7,), gamma=(5e-5,), p_target_kpa=(35.0,))
+        tuned = TUNED_WEIGHTS["grub"]  # the new plant's own start weights, not King Louie's patched ones
+        assert rt.weights == PressureMPCWeights(alpha=tuned["alpha"], beta=tuned["beta"], gamma=tuned["gamma"],
+                                                p_target_kpa=(35.0,))
         wait_until(lambda: rt.snapshot().control.ticks > 5, "the grub's controller to tick")
         assert controller.model is not None and controller.model.n_joints == 1
         rt.switch_plant("baxter")
@@ -182,7 +184,8 @@ def test_patch_gains_changes_what_the_controller_uses() -> None:
     spy = Spy()
     with SimRuntime("king-louie", controller_factory=spy, warm_up=False) as rt, TestClient(create_app(rt, None)) as client:
         before = client.get("/api/gains").json()
-        assert before["alpha"] == [10.0] * 4 and set(before) == {"alpha", "beta", "gamma", "p_target_kpa"}
+        assert before["alpha"] == list(TUNED_WEIGHTS["king-louie"]["alpha"])  # the simulated plant's start
+        assert set(before) == {"alpha", "beta", "gamma", "p_target_kpa"}
         response = client.patch("/api/gains", json={"alpha": [10, 12, 10, 10]})
         assert response.status_code == 200, response.text
         assert response.json()["alpha"] == [10.0, 12.0, 10.0, 10.0]
@@ -226,7 +229,7 @@ def test_baxter_gains_have_no_pressure_target() -> None:
     with SimRuntime("baxter", controller="open-loop") as rt, TestClient(create_app(rt, None)) as client:
         gains = client.get("/api/gains").json()
         assert set(gains) == {"alpha", "beta", "gamma"}
-        assert gains["gamma"] == [150.0, 700.0, 100.0, 400.0, 100.0, 100.0, 300.0]  # thesis Table 3.1
+        assert gains["gamma"] == list(TUNED_WEIGHTS["baxter"]["gamma"])  # its start weights, in order
         assert_refused(client.patch("/api/gains", json={"p_target_kpa": [1.0] * 7}), "p_target_kpa")
         # In open loop the gains wait for the next controller.
         assert client.patch("/api/gains", json={"alpha": 4.0}).status_code == 200

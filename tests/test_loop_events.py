@@ -47,7 +47,7 @@ def test_the_loop_publishes_each_change_as_it_carries_it_out() -> None:
         rt.advance(0.05)
         gains = [e for e in rt.snapshot().events if e.seq > start and e.kind == "gains"]
         assert len(gains) == 1 and gains[0].t_s == pytest.approx(0.1, abs=0.01)  # swapped in at the next iteration
-        assert "alpha: [10.0] -> [12.0]" in gains[0].text()
+        assert f"alpha: [{rt.default_weights().alpha[0]}] -> [12.0]" in gains[0].text()
 
         rt.start_goal("steps", build_steps(rt.info, 10.0, 1.0, (0,)), repeat=True)
         rt.set_law("composite-mpc")

@@ -20,7 +20,7 @@ from fastapi.testclient import TestClient
 from conftest import SimRuntime, assert_refused
 
 from controllers.adaptive import default_adaptive_gains
-from controllers.gains import PressureMPCWeights
+from controllers.gains import TUNED_WEIGHTS, PressureMPCWeights
 from console.app import create_app
 from console.presets import Preset, PresetStore, _from_toml, to_toml
 from console.runtime import Runtime
@@ -199,14 +199,22 @@ def test_a_preset_of_another_plant_is_refused(kl, tmp_path: Path) -> None:
 
 def test_reset_gives_the_default_weights_and_adaptive_gains(kl) -> None:
     rt, client, _folder = kl
+    started = rt.weights
     assert client.patch("/api/gains", json={"alpha": 1, "gamma": 0, "p_target_kpa": 50}).status_code == 200
     assert client.patch("/api/adaptive/gains", json={"gamma": 5, "sigma": 3, "deadband_deg": 2}).status_code == 200
     response = client.post("/api/gains/reset")
+    assert response.status_code == 200, response.text
+    tuned = TUNED_WEIGHTS["king-louie"]
+    assert rt.weights == started and rt.weights.alpha == tuned["alpha"]  # the simulated plant starts on tuned
+    assert client.get("/api/gains").json() == response.json()["weights"]
+    response = client.post("/api/gains/reset?weights=thesis")
     assert response.status_code == 200, response.text
     rest_kpa = float(rt.rest_input()[0])  # the rest pressure (35 kPa on King Louie)
     expected = PressureMPCWeights(alpha=(10.0,) * 4, beta=(0.7,) * 4, gamma=(5e-5,) * 4, p_target_kpa=(rest_kpa,) * 4)
     assert rt.weights == expected  # the thesis's weights (Sec 3.4.2)
     assert client.get("/api/gains").json() == response.json()["weights"]
+    refused = client.post("/api/gains/reset?weights=fast")
+    assert refused.status_code == 422 and "tuned" in refused.text and rt.weights == expected
     defaults = default_adaptive_gains(rt.adaptive_layout(), "king-louie", "mrac-mpc")
     assert rt.adaptive_gains == defaults
     assert response.json()["adaptive_gains"] == client.get("/api/adaptive/gains").json()

@@ -37,7 +37,7 @@ from controllers.adaptive import AdaptiveGains, AdaptiveMPC
 from controllers.catalog import ADAPTIVE_NAMES
 from controllers.inertia import EstimatingMPC
 from controllers.theta import ThetaFileError, load_theta, save_theta
-from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, default_weights
+from controllers.gains import ImpedanceMPCWeights, PressureMPCWeights, weight_set
 from controllers.goals import SineTrajectory, StepSequence
 from controllers.metrics import LINK_METRIC_NAMES, metric_heading, rms_error_deg, step_metrics
 from controllers.registry import make_controller
@@ -130,9 +130,9 @@ def _setup(e: Experiment) -> _Setup:
 
 
 def _weights(section: ControllerSection, model: plant.ArmModel, joints: tuple[int, ...], factors: dict | None = None):
-    """The thesis's defaults, with the section's weights (scalars broadcast) on
-    top, times the tuning ``factors`` ({"alpha": f, ...}) when given."""
-    base = default_weights(model, joints).model_dump()
+    """The section's weight set (the thesis's by default), with the section's weights
+    (scalars broadcast) on top, times the tuning ``factors`` ({"alpha": f, ...}) when given."""
+    base = weight_set(model, section.weight_set, joints).model_dump()
     cls = ImpedanceMPCWeights if isinstance(model, ImpedanceArm) else PressureMPCWeights
     for key, value in section.weights.items():
         if key not in base:

@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from controllers.gains import WEIGHT_SETS
 from plant.names import PLANT_NAMES
 
 from console.api_common import StrictBool, StrictInt, StrictNumber, error_text
@@ -110,7 +111,8 @@ class GoalSection(_Section):
 
 
 class ControllerSection(_Section):
-    """One controller to run; weights are per controlled link (a scalar is broadcast).
+    """One controller to run; weights are per controlled link (a scalar is broadcast), on top
+    of the named ``weight_set`` (``thesis``, the default, or the plant's ``tuned`` weights).
 
     Adaptive controllers (``mrac-mpc``, ``mrac-direct``, ``composite-mpc``)
     take scalar gains in ``options`` (``gamma``, ``sigma``, ``alpha_ref``,
@@ -126,6 +128,7 @@ class ControllerSection(_Section):
 
     name: str
     label: str | None = None
+    weight_set: Literal[WEIGHT_SETS] = "thesis"  # the base weights (controllers.gains.WEIGHT_SETS)
     weights: dict[str, Finite | tuple[Finite, ...]] = {}
     options: dict[str, Finite] = {}
     rate_hz: Positive | None = None

@@ -154,13 +154,13 @@ def best_preset_text(space: TuneSpace, params: dict[str, float], name: str) -> s
     from console.experiments.runner import _controller, _setup, _weights
     from console.experiments.schema import Experiment
     from console.presets import Preset, to_toml
-    from controllers.gains import default_weights
+    from controllers.gains import weight_set
 
     e = Experiment.model_validate(space.trial_doc(params, full=True))
     setup = _setup(e)
     section = e.controllers[0]
     tuned = _weights(section, setup.nominal, setup.joints).model_dump()
-    weights = {k: list(v) for k, v in default_weights(setup.nominal).model_dump().items()}
+    weights = {k: list(v) for k, v in weight_set(setup.nominal, section.weight_set).model_dump().items()}
     for key, values in tuned.items():
         for joint, value in zip(setup.joints, values):
             weights[key][joint] = float(value)
