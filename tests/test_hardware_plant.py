@@ -444,6 +444,8 @@ def test_command_latency_through_the_bridge(hardware):
 
 def test_the_console_runtime_drives_it_unchanged(hardware):
     from console.runtime import Runtime
+    from controllers.gains import default_weights
+    from plant import load_model
 
     # a noise-free emulator, as `softarm emulate-hardware` runs: an arm at an exact rest
     # repeats every pose, which must not read as frozen trackers
@@ -463,6 +465,7 @@ def test_the_console_runtime_drives_it_unchanged(hardware):
     print(f"\nRuntime over the bridge: {snap.control.control_rate_hz:.1f} control ticks/s, {rate:.1f} commands/s "
           f"at the emulator, loop {snap.stats.loop_rate_hz:.0f} steps/s, {snap.control.deadline_misses} misses")
     assert snap.control.mode == "ct-mpc"
+    assert rt.weights == default_weights(load_model("king-louie"))  # a robot starts on the thesis's weights
     assert snap.control.faults == 0
     assert 150 < rate < 330  # 300 Hz asked; this process also runs the emulator (see STALE_S)
     assert not hp.watchdog.latched, hp.watchdog.reason
