@@ -67,7 +67,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from plant.catalog import LB_KG
+from plant.units import LB_KG
 
 __all__ = [
     "GoalEvent",

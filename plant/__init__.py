@@ -19,14 +19,16 @@ from typing import TYPE_CHECKING, Any
 from plant.names import PLANT_NAMES
 
 if TYPE_CHECKING:  # what the lazy attributes below are, for type checkers and IDEs
-    from plant.catalog import LB_KG, UnknownPlantError, baxter_urdf_path, load_model, urdf_package_root
+    from plant.catalog import UnknownPlantError, baxter_urdf_path, load_model, urdf_package_root
     from plant.impedance import ImpedanceArm, ImpedanceParams
     from plant.interface import Command, Fault, InputKind, Measurement, Plant, PlantInfo, WriteStatus
     from plant.model import ArmModel
     from plant.pneumatic import PneumaticArm, PneumaticParams
+    from plant.units import LB_KG
 
 _LAZY = {
-    "plant.catalog": ("LB_KG", "UnknownPlantError", "load_model", "baxter_urdf_path", "urdf_package_root"),
+    "plant.units": ("LB_KG",),
+    "plant.catalog": ("UnknownPlantError", "load_model", "baxter_urdf_path", "urdf_package_root"),
     "plant.model": ("ArmModel",),
     "plant.pneumatic": ("PneumaticArm", "PneumaticParams"),
     "plant.impedance": ("ImpedanceArm", "ImpedanceParams"),

@@ -19,6 +19,7 @@ from plant.model import ArmModel, validate_payload
 from plant.names import PLANT_NAMES
 from plant.pneumatic import PneumaticArm, PneumaticParams
 from plant.rigid_body import PayloadMount, RigidBody
+from plant.units import LB_KG
 
 __all__ = [
     "LB_KG",
@@ -29,7 +30,6 @@ __all__ = [
     "urdf_package_root",
 ]
 
-LB_KG = 0.45359237  # one pound, kg (exact)
 P_MAX_KPA = 137.9  # thesis: chambers 0-20 psi gauge (20 psi = 137.9 kPa)
 BAXTER_RIGHT_ARM = ("right_s0", "right_s1", "right_e0", "right_e1", "right_w0", "right_w1", "right_w2")
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from plant.interface import InputKind
 from plant.rigid_body import PayloadMount, RigidBody
+from plant.units import LB_KG
 
 __all__ = ["ArmModel", "validate_payload", "payload_limit_text", "PAYLOAD_TOLERANCE_KG"]
 
@@ -33,7 +34,6 @@ def payload_limit_text(max_payload_kg: float, first: str = "kg") -> str:
     """A maximum payload in words, exact to the display: ``"1.36078 kg (3.00 lb)"`` (``first``
     "kg") or ``"3.00 lb (1.36078 kg)"`` ("lb"). Six significant digits: the value printed is
     never below what is refused (the tolerance is far wider than the rounding)."""
-    from plant.catalog import LB_KG  # here: plant.catalog imports this module
 
     lb = max_payload_kg / LB_KG
     lb_text = f"{lb:.2f}" if abs(lb - round(lb, 2)) < 1e-9 else f"{lb:.6g}"

@@ -59,6 +59,14 @@ def test_the_catalogs_and_the_cli_need_no_numpy() -> None:
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
 
 
+def test_parsing_a_goal_script_loads_no_plant_model() -> None:
+    """A goal script's ``payload=3lb`` needs the pound, not Pinocchio and the plant catalog."""
+    code = ("import sys; from controllers.goals import parse_goal_script; "
+            "print(sorted({'pinocchio', 'plant.catalog'} & set(sys.modules)))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
+
+
 _LOWER = {"plant": ("controllers", "console", "web"), "controllers": ("console", "web")}
 
 
