@@ -489,10 +489,6 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_cmd_bench)
 
 
-def _fmt(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
-
-
 def _cmd_recordings_list(args: argparse.Namespace) -> int:
     """Every .rrd under DIR, newest first, one line each."""
     from pathlib import Path
@@ -560,13 +556,17 @@ def _cmd_recordings_show(args: argparse.Namespace) -> int:
     if not doc["links"]:
         print("metrics: no goal moves in this recording")
         return 0
+    from controllers.metrics import LINK_METRIC_NAMES, metric_heading
+
     print(f"metrics recomputed from the file (goal: {doc['goal_kind']}):")
-    print(f"  {'link':>4}  {'RMS deg':>9}  {'q_goal err deg':>14}  {'rise 95% s':>10}  "
-          f"{'settle 5% s':>11}  {'overshoot %':>11}")
+    # the metrics' catalog, in its order: those the file gives (a sine's links have the RMS only)
+    columns = [(name, metric_heading(name)) for name in LINK_METRIC_NAMES
+               if any(name in m for m in doc["links"].values())]
+    widths = [max(len(heading), 9) for _, heading in columns]
+    print(f"  {'link':>4}" + "".join(f"  {heading:>{w}}" for (_, heading), w in zip(columns, widths)))
     for link, m in doc["links"].items():
-        print(f"  {link:>4}  {_fmt(m.get('rms_error_deg'), '9.3f')}  {_fmt(m.get('goal_error_deg'), '14.3f')}  "
-              f"{_fmt(m.get('rise_time_95_s'), '10.3f')}  {_fmt(m.get('settling_time_5pct_s'), '11.3f')}  "
-              f"{_fmt(m.get('overshoot_pct'), '11.2f')}")
+        cells = ("-" if m.get(name) is None else f"{m[name]:.3f}" for name, _ in columns)
+        print(f"  {link:>4}" + "".join(f"  {cell:>{w}}" for cell, w in zip(cells, widths)))
     return 0
 
 

@@ -98,6 +98,10 @@ def test_show_prints_the_per_link_rms(experiment_dir: Path) -> None:
     assert "plant/q_deg" in result.stdout and "samples:" in result.stdout
     for link, metrics in run["links"].items():
         assert f"{metrics['rms_error_deg']:9.3f}" in result.stdout, (link, result.stdout)
+    from controllers.metrics import LINK_METRIC_NAMES, metric_heading
+
+    for name in LINK_METRIC_NAMES:  # every metric of the catalog, under the heading the experiments print
+        assert metric_heading(name) in result.stdout, name
 
     result = _cli("show", "--json", str(experiment_dir / run["recording"]))
     assert result.returncode == 0, result.stderr
