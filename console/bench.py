@@ -47,6 +47,7 @@ from typing import Callable
 import numpy as np
 
 import plant
+from console.control import ControlSpec, control_spec
 from console.loop.core import control_ticks
 from controllers.mpc import ControlOutput, LinearizedMPC
 from controllers.qp import PEER_SOLVERS, make_solver
@@ -136,14 +137,22 @@ def _time_controller(
     )
 
 
+def thesis_spec(name: str) -> ControlSpec:
+    """The rate and horizon the console runs plant ``name`` at: the thesis's
+    (:func:`console.control.control_spec`, the one place they are written)."""
+    return control_spec(SimulatedPlant.create(name).info)
+
+
 def bench_controllers(
     ticks: int = 400, backends: tuple[str, ...] = ("daqp", "daqp!", "osqp!"), methods: tuple[str, ...] = ("ct", "fs", "ts"),
     baxter_joints: tuple[int, ...] = tuple(range(1, 8)), on_row: Callable[[BenchRow], None] | None = None,
 ) -> list[BenchRow]:
-    """Baxter with 1..7 joints at 200 Hz, T_c = 20, and King Louie's 4 joints at 300 Hz, T_c = 35."""
+    """Baxter with 1..7 joints and King Louie's 4 joints, each at its rate and horizon
+    (:func:`thesis_spec`: 200 Hz, T_c = 20; 300 Hz, T_c = 35)."""
     rows = []
-    configs = [("baxter", BAXTER_RIGHT_ARM[:k], 20, 200.0) for k in baxter_joints]
-    configs.append(("king-louie", None, 35, 300.0))
+    baxter, king_louie = thesis_spec("baxter"), thesis_spec("king-louie")
+    configs = [("baxter", BAXTER_RIGHT_ARM[:k], baxter.horizon, baxter.rate_hz) for k in baxter_joints]
+    configs.append(("king-louie", None, king_louie.horizon, king_louie.rate_hz))
     for name, joints, horizon, rate in configs:
         for backend in backends:
             for method in methods:
@@ -200,7 +209,8 @@ def _rigid_body_terms_us(model: plant.ArmModel, states: np.ndarray) -> float:
     return float(np.median(times) * 1e6)
 
 
-STAGE_CONFIGS = (("baxter", None, 20, 200.0), ("king-louie", None, 35, 300.0))
+STAGE_CONFIGS = ("baxter", "king-louie")
+"""The plants of the stage table, every joint, at their rate and horizon (:func:`thesis_spec`)."""
 
 
 def bench_stages(ticks: int = 400) -> tuple[list[dict], dict[str, list]]:
@@ -208,9 +218,11 @@ def bench_stages(ticks: int = 400) -> tuple[list[dict], dict[str, list]]:
     binding ticks), and the QPs the binding ticks solved: {config: [(H, f, lb, ub,
     warm start, DAQP's x), ...]} in tick order, per problem (:func:`bench_solvers`)."""
     rows, recorded = [], {}
-    for name, joints, horizon, rate in STAGE_CONFIGS:
-        sim = SimulatedPlant.create(name, joints=joints, backend="compiled")
-        model = plant.load_model(name, joints=joints)
+    for name in STAGE_CONFIGS:
+        spec = thesis_spec(name)
+        horizon, rate = spec.horizon, spec.rate_hz
+        sim = SimulatedPlant.create(name, backend="compiled")
+        model = plant.load_model(name)
         ctl = LinearizedMPC(model, "ct", 1.0 / rate, horizon)
         stages, totals, binding, states = np.zeros((ticks, len(STAGES))), np.empty(ticks), np.zeros(ticks, bool), []
         qps: list = []
@@ -301,11 +313,12 @@ def bench_adaptive(ticks: int = 400) -> list[dict]:
     3 lb in the hand unknown to them, 20 deg steps every second."""
     from controllers.registry import make_controller
 
-    rate = 300.0
+    spec = thesis_spec("king-louie")
+    rate = spec.rate_hz
     rows = []
     for name in ADAPTIVE_BENCH:
         sim = SimulatedPlant(plant.load_model("king-louie", payload_kg=3 * plant.LB_KG))
-        ctl = make_controller(name, plant.load_model("king-louie"), 1.0 / rate, 35, joints=(1, 2, 3))
+        ctl = make_controller(name, plant.load_model("king-louie"), 1.0 / rate, spec.horizon, joints=(1, 2, 3))
         step, binding = np.empty(ticks), np.zeros(ticks, bool)
 
         def goal(t_s: float) -> np.ndarray:  # 20 deg on links 2-4 every other second
@@ -348,19 +361,24 @@ def bench_simulator(duration_s: float = 2.0, repeats: int = 5) -> dict[str, dict
     return out
 
 
-CLOSED_LOOPS = (  # plant, rate, horizon, controlled joints, goal links and amplitude (king-louie-steps, baxter-7dof, ...)
-    ("king-louie", 300.0, 35, (1, 2, 3), 40.0, 6.0),
-    ("baxter", 200.0, 20, None, 20.0, 2.0),
-    ("grub", 100.0, 30, None, 60.0, 8.0),
-)
+CLOSED_LOOPS = ("king-louie-steps", "baxter-7dof", "grub-mrac")
+"""The shipped experiments whose plant, rate, horizon, goal links, step and hold the closed-loop
+bench takes (without their payloads and offsets: plain steps from 0)."""
 
 
 def bench_closed_loop(duration_s: float = 4.0) -> dict[str, dict]:
     """A CT-MPC closed loop per plant on each simulator backend (a step on the
     goal links, the controller at its rate): simulated seconds per wall second,
     and the controller's share of the wall time."""
+    from console.experiments.schema import load_experiment
+
     out: dict[str, dict] = {}
-    for name, rate, horizon, joints, amplitude_deg, hold_s in CLOSED_LOOPS:
+    for experiment in CLOSED_LOOPS:
+        e = load_experiment(experiment)
+        name, rate, horizon, amplitude_deg, hold_s = e.plant.name, e.rate_hz, e.horizon, e.goal.amplitude_deg, e.goal.hold_s
+        n_joints = plant.load_model(name).n_joints
+        joints = tuple(link - 1 for link in e.goal.links)
+        joints = None if joints == tuple(range(n_joints)) else joints
         out[name] = {}
         for backend in SIM_BACKENDS:
             sim = SimulatedPlant.create(name, backend=backend)

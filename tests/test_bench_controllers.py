@@ -60,3 +60,17 @@ def test_the_bench_sections_report_free_and_binding_ticks_stages_and_solvers() -
     text = bench.format_bench({"controllers": [], "ratios": [], "stages": stages, "solvers": solvers,
                                "simulator": {}})
     assert "Riccati" in text and "daqp" in text
+
+
+def test_the_bench_runs_the_console_s_rate_and_horizon_and_the_experiments_steps() -> None:
+    """One place for the thesis's rate and horizon (console.control.control_spec): the bench's
+    configurations and the thesis's experiments agree with it."""
+    from console.experiments.schema import load_experiment
+
+    for experiment in bench.CLOSED_LOOPS:
+        e = load_experiment(experiment)
+        if e.plant.name != "grub":  # the Grub's simulations in the thesis ran at 100 Hz (Ch 4)
+            spec = bench.thesis_spec(e.plant.name)
+            assert (e.rate_hz, e.horizon) == (spec.rate_hz, spec.horizon), experiment
+    assert (bench.thesis_spec("king-louie").rate_hz, bench.thesis_spec("king-louie").horizon) == (300.0, 35)
+    assert (bench.thesis_spec("baxter").rate_hz, bench.thesis_spec("baxter").horizon) == (200.0, 20)
