@@ -82,6 +82,8 @@ RESULTS: tuple[Result, ...] = (
     Result("grub-goal", "grub-goal", title="Out of the box: the Grub, the thesis's weights and the tuned ones"),
     Result("king-louie-goal", "king-louie-goal", title="Out of the box: King Louie, all four links"),
     Result("baxter-goal", "baxter-goal", title="Out of the box: Baxter, all seven joints"),
+    Result("king-louie-mrac-tuned", "king-louie-mrac-tuned",
+           title="King Louie, 3 lb unknown, every controller on the tuned weights", thesis=False),
 )
 """Every published result, in the page's order: the one list of what the docs show."""
 
