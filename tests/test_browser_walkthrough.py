@@ -108,6 +108,8 @@ def test_a_newcomer_walks_through_the_console(chromium, start_serve, shots_dir: 
             link = page.locator("#rerun-open a")
 
             def opened() -> bool:  # the list is rebuilt every 3 s: a click may land on a row being replaced
+                if link.is_visible():  # a click before this one started the viewer
+                    return True
                 try:
                     row.locator("button.open-rerun").click(timeout=5_000)
                     link.wait_for(state="visible", timeout=30_000)

@@ -272,8 +272,19 @@ async function answerOf(response) {
   return body;
 }
 
+// While a viewer starts, every "rerun" button stays disabled, those of the rows the list rebuilds
+// every 3 s too: another click would make the console stop the starting viewer and start again.
+let viewerStarting = false;
+
+function setOpenButtonsDisabled(disabled) {
+  for (const b of document.querySelectorAll("button.open-rerun")) b.disabled = disabled;
+}
+
 // Start a rerun web viewer (``request`` answers {name, url}) and open it in a new tab.
 async function startViewer(button, request) {
+  if (viewerStarting) return;
+  viewerStarting = true;
+  setOpenButtonsDisabled(true);
   button.disabled = true;
   const previous = button.textContent;
   button.textContent = "starting\u2026";
@@ -288,6 +299,8 @@ async function startViewer(button, request) {
   } catch (err) {
     showRecordingsError(`open in rerun failed: ${err.message}`);
   } finally {
+    viewerStarting = false;
+    setOpenButtonsDisabled(false);
     button.disabled = false;
     button.textContent = previous;
   }
@@ -411,6 +424,7 @@ function recordingRow(rec) {
   open.className = "open-rerun";
   open.textContent = "rerun";
   open.title = "open in rerun's web viewer";
+  open.disabled = viewerStarting;
   open.addEventListener("click", () => openInRerun(rec.name, open));
   const remove = document.createElement("button");
   remove.type = "button";
