@@ -4,9 +4,9 @@
 ``PUT /api/presets/{name}`` saves what runs now under that name, ``POST
 /api/presets/{name}/load`` applies one, ``DELETE /api/presets/{name}`` removes one,
 and ``POST /api/gains/reset`` puts the weights to a weight set (``?weights=tuned`` or
-``thesis``) and the adaptive gains back to their defaults (see :mod:`console.presets`). A name that is not a plain
-file name, a preset of another plant or one whose gains the schemas refuse get 422
-with the reason (nothing changed); an unknown name 404.
+``thesis``) and the adaptive gains back to their defaults (see :mod:`console.presets`). A
+name that is not a plain file name, a preset of another plant or one whose gains the
+schemas refuse get 422 with the reason (nothing changed); an unknown name 404.
 """
 
 from __future__ import annotations

@@ -140,7 +140,7 @@ def _time_controller(
 def thesis_spec(name: str) -> ControlSpec:
     """The rate and horizon the console runs plant ``name`` at: the thesis's
     (:func:`console.control.control_spec`, the one place they are written)."""
-    return control_spec(SimulatedPlant.create(name).info)
+    return control_spec(plant.load_model(name))
 
 
 def bench_controllers(
@@ -376,15 +376,13 @@ def bench_closed_loop(duration_s: float = 4.0) -> dict[str, dict]:
     for experiment in CLOSED_LOOPS:
         e = load_experiment(experiment)
         name, rate, horizon, amplitude_deg, hold_s = e.plant.name, e.rate_hz, e.horizon, e.goal.amplitude_deg, e.goal.hold_s
-        n_joints = plant.load_model(name).n_joints
         joints = tuple(link - 1 for link in e.goal.links)
-        joints = None if joints == tuple(range(n_joints)) else joints
         out[name] = {}
         for backend in SIM_BACKENDS:
             sim = SimulatedPlant.create(name, backend=backend)
             model = plant.load_model(name)
             ctl = LinearizedMPC(model, "ct", 1.0 / rate, horizon, joints=joints)
-            links = list(joints or range(model.n_joints))
+            links = list(joints)
             ticks = int(round(duration_s * rate))
             hold = int(round(hold_s * rate))
 

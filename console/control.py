@@ -180,8 +180,9 @@ class ControlSpec:
         return 1.0 / self.rate_hz
 
 
-def control_spec(info: PlantInfo) -> ControlSpec:
-    """The thesis's rate and horizon: pneumatic arms 300 Hz / T_c = 35, Baxter 200 Hz / T_c = 20."""
+def control_spec(info: PlantInfo | ArmModel) -> ControlSpec:
+    """The thesis's rate and horizon: pneumatic arms 300 Hz / T_c = 35, Baxter 200 Hz / T_c = 20
+    (of a plant's info or of its model: only the input kind counts)."""
     if info.input_kind == InputKind.PRESSURE:
         return ControlSpec(rate_hz=300.0, horizon=35)  # thesis: King Louie at 300 Hz, T_c = 35
     return ControlSpec(rate_hz=200.0, horizon=20)  # thesis: physical Baxter, 200 Hz, T_c = 20

@@ -342,6 +342,11 @@ class _ThetaCopy:
         return self._state
 
 
+def _is_robot(info: PlantInfo) -> bool:
+    """Whether ``info`` describes a real robot (:class:`plant.hardware.plant.HardwarePlant` says so)."""
+    return bool(info.extra.get("hardware"))
+
+
 def _default_factory(seed: int) -> PlantFactory:
     def build(name: str) -> SimulatedPlant:
         return SimulatedPlant.create(name, payload_kg=0.0, seed=seed)
@@ -750,7 +755,7 @@ class Runtime:
     @property
     def hardware(self) -> bool:
         """Whether the plant is a real robot (:class:`plant.hardware.plant.HardwarePlant`)."""
-        return bool(self._sim.info.extra.get("hardware"))
+        return _is_robot(self._sim.info)
 
     def hardware_status(self) -> dict | None:
         """The robot's connection, watchdog state and per-topic rates and latencies
@@ -1307,7 +1312,7 @@ class Runtime:
             factory=self._controller_factory,
             clock=self._clock,
             events=self._events,
-            start_weights="thesis" if sim.info.extra.get("hardware") else "tuned",
+            start_weights="thesis" if _is_robot(sim.info) else "tuned",
         )
 
     def _reset_published_locked(self) -> None:

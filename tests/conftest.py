@@ -201,6 +201,24 @@ def get_json(url: str) -> dict:
     return send_json("GET", url)
 
 
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs: a zombie (exited, not yet reaped by its parent, or by
+    nobody when its parent died first) counts as gone. Linux's /proc."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def child_pids(pid: int) -> list[int]:
+    """The children of process ``pid`` (those of every thread of it; Linux's /proc)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found += [int(c) for c in (task / "children").read_text().split()]
+    return found
+
+
 def port_is_free(port: int) -> bool:
     """Nothing listens on 127.0.0.1:port and a new server could bind it.
 

@@ -9,26 +9,18 @@ import time
 import numpy as np
 import pytest
 
+from conftest import process_alive
 from plant.hardware.config import example_path, load_hardware_config
 from plant.hardware.emulator import EmulatorError
 from plant.hardware.emulator_process import EmulatorProcess
 from plant.simulator import SimConfig, SimulatedPlant
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:  # a zombie (exited, not yet reaped) is gone too
-        return f.read().split()[2] != "Z"
-
-
 def test_it_serves_the_robot_in_another_process_and_answers_for_it():
     config = load_hardware_config(example_path("grub"))
     with EmulatorProcess("grub", config, sim_config=SimConfig(initial_q_rad=(0.3,))) as emu:
         pid = emu._process.pid
-        assert pid != os.getpid() and _alive(pid)
+        assert pid != os.getpid() and process_alive(pid)
         assert emu.url == f"ws://127.0.0.1:{emu.port}"
         time.sleep(0.3)
         stats = emu.stats()
@@ -44,9 +36,9 @@ def test_it_serves_the_robot_in_another_process_and_answers_for_it():
         assert emu.last_command_perf() is None  # nobody has commanded it
         assert emu.commands_after(0.0, None) == []  # and its command log says so
     deadline = time.monotonic() + 5.0
-    while _alive(pid) and time.monotonic() < deadline:
+    while process_alive(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert not _alive(pid)
+    assert not process_alive(pid)
     with pytest.raises(EmulatorError, match="not running"):
         emu.stats()
 

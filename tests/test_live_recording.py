@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from conftest import SimRuntime, get_json, port_is_free, send_json, wait_sim_s, wait_until
+from conftest import SimRuntime, child_pids, get_json, port_is_free, process_alive, send_json, wait_sim_s, wait_until
 from console.goal import build_steps
 from console.recorder import RunRecorder, RunSpec, recording_file_name
 from console.recording import RecordingError, complete_prefix_bytes, read_series, recording_metrics, recording_summary
@@ -357,23 +357,6 @@ def call_post(url: str) -> dict:
     return send_json("POST", url, timeout_s=60.0)
 
 
-def child_pids(pid: int) -> list[int]:
-    """The children of process ``pid`` (those of every thread of it; Linux's /proc)."""
-    found = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        found += [int(c) for c in (task / "children").read_text().split()]
-    return found
-
-
-def process_gone(pid: int) -> bool:
-    """Whether process ``pid`` has exited (gone, or a zombie nobody has reaped yet)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return True
-    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
-
-
 def test_a_console_killed_with_sigkill_leaves_a_readable_recording(start_serve, tmp_path: Path) -> None:
     with start_serve("--plant", "grub", "--recordings-dir", str(tmp_path)) as served:
         served.wait_for_line(r"operator page:")
@@ -391,7 +374,7 @@ def test_a_console_killed_with_sigkill_leaves_a_readable_recording(start_serve, 
     wait_until(lambda: port_is_free(viewer["viewer_port"]) and port_is_free(viewer["grpc_port"]),
                "the rerun viewer to go with the console", timeout_s=15)
     # the loop process engages the e-stop, finishes the recording and exits: read it after that
-    wait_until(lambda: all(process_gone(pid) for pid in children), "the loop process to exit", timeout_s=30)
+    wait_until(lambda: not any(process_alive(pid) for pid in children), "the loop process to exit", timeout_s=30)
     path = only_file(tmp_path)
     t, _q = read_series(path, "plant/q_deg")  # rerun's own reader would refuse a cut-off file
     survived = int(np.sum(t <= t_before))

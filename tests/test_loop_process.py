@@ -19,7 +19,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, wait_until
+from conftest import REPO_ROOT, process_alive, wait_until
 
 from console.loop.board import BoardReader
 from console.loop.client import RuntimeClient
@@ -147,23 +147,10 @@ def test_a_dead_ui_engages_the_estop_and_the_loop_process_exits_cleanly(tmp_path
         ui.wait(timeout=10)
         state = wait_until(lambda: (s := board.read()[1]).estop and s, "the e-stop", timeout_s=30.0)
         assert np.all(state.u == 0.0)  # vented
-        wait_until(lambda: not _alive(info["pid"]), "the loop process to exit", timeout_s=60.0)
+        wait_until(lambda: not process_alive(info["pid"]), "the loop process to exit", timeout_s=60.0)
         assert not any(sock == info["socket"] for sock, _key in consoles_of_this_user())  # its folder is gone
     finally:
         board.close()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie (exited, not reaped by its dead parent yet) counts as gone
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def test_a_dead_loop_process_is_reported_and_every_change_is_refused(loop) -> None:

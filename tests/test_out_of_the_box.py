@@ -22,17 +22,14 @@ HOLD_S = 60.0
 SETTLE_S = 10.0  # the step's transient, before the minute that must stay within 1 deg
 
 
-def pose_of(plant_name: str) -> np.ndarray:
-    """The pose the step starts from, deg: the plant's `<plant>-goal` experiment's offset."""
+def step_of(plant_name: str) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The plant's `<plant>-goal` experiment's step, deg: the pose it starts from (its offset),
+    the pose 20 deg on (times its direction factors), and whether it reports the end effector."""
     e = load_experiment(f"{plant_name}-goal")
-    n = load_model(plant_name).n_joints
-    return np.broadcast_to(np.asarray(e.goal.offset_deg, float), (n,)).copy()
-
-
-def direction_of(plant_name: str) -> np.ndarray:
-    e = load_experiment(f"{plant_name}-goal")
-    n = len(e.goal.links)
-    return np.ones(n) if e.goal.direction is None else np.asarray(e.goal.direction, float)
+    assert e.goal.amplitude_deg == 20.0 and len(e.goal.links) == load_model(plant_name).n_joints  # every joint
+    start = np.broadcast_to(np.asarray(e.goal.offset_deg, float), (load_model(plant_name).n_joints,)).copy()
+    direction = np.ones(len(e.goal.links)) if e.goal.direction is None else np.asarray(e.goal.direction, float)
+    return start, start + e.goal.amplitude_deg * direction, e.report.end_effector
 
 
 @pytest.mark.parametrize("plant_name", PLANT_NAMES)
@@ -40,17 +37,15 @@ def test_a_20_deg_step_on_every_joint_ends_within_1_deg_and_stays_there_for_a_mi
     with SimRuntime(plant_name, controller="ct-mpc", warm_up=False) as rt:
         n = rt.info.n_joints
         assert rt.weights == weight_set(load_model(plant_name), "tuned")  # what the console starts on
-        offset = pose_of(plant_name)
+        offset, goal_deg, reports_end_effector = step_of(plant_name)
         rt.start_goal("steps", build_steps(rt.info, 0.0, 5.0, list(range(n)), offset.tolist()), repeat=False)
         wait_sim_s(rt, 5.0)  # at rest in the start pose
-        goal_deg = offset + 20.0 * direction_of(plant_name)
         # one step of 20 deg (times baxter-goal's direction factors) on every joint, held
         rt.start_goal("steps", build_steps(rt.info, 0.0, 2 * HOLD_S, list(range(n)), goal_deg.tolist()),
                       repeat=False)
         wait_sim_s(rt, SETTLE_S)
         worst_deg, worst_m = np.zeros(n), 0.0
         model = load_model(plant_name)
-        reports_end_effector = load_experiment(f"{plant_name}-goal").report.end_effector  # Baxter's
         goal_rad = np.deg2rad(goal_deg)
         for _ in range(int(HOLD_S)):
             wait_sim_s(rt, 1.0)

@@ -23,7 +23,7 @@ import optuna
 import pytest
 
 import tuning_fakes
-from conftest import REPO_ROOT, wait_until
+from conftest import REPO_ROOT, process_alive, wait_until
 from console.cli import main
 from console.presets import Preset, PresetStore, check_preset
 from console.runtime import Runtime
@@ -178,14 +178,6 @@ def sigint_as(request):
     signal.signal(signal.SIGINT, previous)
 
 
-def _alive(pid: int) -> bool:
-    """Whether process ``pid`` still runs (a zombie, dead and not yet reaped, does not)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def _trials(out: Path, state) -> dict[int, float]:
     study = optuna.load_study(study_name="softarm-tune", storage=f"sqlite:///{out / 'study.db'}")
     return {t.number: t.params["controller.weights.alpha"] for t in study.trials if t.state == state}
@@ -220,7 +212,7 @@ def test_an_interrupted_study_resumes_without_repeating_finished_trials(tmp_path
     # the calls before the resume: the cut-off batch's second trial may not have started (loaded machine)
     before = tuning_fakes.calls(log)
     stalled = {pid for _alpha, pid in before[2:]}
-    wait_until(lambda: not any(_alive(pid) for pid in stalled), "the cut-off trials' workers to be gone", 30.0)
+    wait_until(lambda: not any(process_alive(pid) for pid in stalled), "the cut-off trials' workers to be gone", 30.0)
     monkeypatch.setenv("SOFTARM_TEST_TUNING_RESUMED", "1")  # the fake's trials return from now on
     status = run_tuning(space, out, opts, evaluate=tuning_fakes.interrupting)  # the same command again
     assert status["state"] == "done" and status["trials_done"] == 8 and status["trials_failed"] == 0
@@ -283,7 +275,7 @@ def test_ctrl_c_stops_softarm_tune_within_seconds_and_the_same_command_resumes(t
             pytest.fail(f"softarm tune ({inherited} SIGINT) still runs {SIGINT_EXIT_S:g} s after SIGINT")
         print(f"softarm tune ({inherited} SIGINT) exited {time.monotonic() - pressed:.2f} s after SIGINT")
         assert proc.returncode == 130, stderr.read_text()
-        wait_until(lambda: not any(_alive(pid) for pid in stalled), "the cut-off trials' workers to be gone", 30.0)
+        wait_until(lambda: not any(process_alive(pid) for pid in stalled), "the cut-off trials' workers to be gone", 30.0)
     assert "run the same command to go on" in stderr.read_text()
     assert json.loads((out / "tune.json").read_text())["state"] == "interrupted"
     finished = _trials(out, optuna.trial.TrialState.COMPLETE)
@@ -314,7 +306,7 @@ def test_a_killed_softarm_tune_leaves_no_worker_behind(tmp_path):
         stalled = {pid for _alpha, pid in tuning_fakes.calls(log)[2:]}
         proc.kill()
         proc.wait(timeout=30)
-        wait_until(lambda: not any(_alive(pid) for pid in stalled), "the orphaned workers to exit", 30.0)
+        wait_until(lambda: not any(process_alive(pid) for pid in stalled), "the orphaned workers to exit", 30.0)
 
 
 def test_resuming_with_another_space_is_refused(tmp_path, study_dir):
